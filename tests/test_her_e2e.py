@@ -1,0 +1,110 @@
+"""End-to-end runs of ppgi_her.py on the real gymnasium-robotics Fetch tasks, as a user runs it."""
+import csv
+import glob
+import json
+import os
+import re
+import shutil
+
+import pytest
+
+from conftest import ROOT
+
+TINY = ["--total-timesteps", "300", "--episodes-per-cycle", "2", "--num-envs", "2", "--cycles-per-epoch", "2",
+        "--critic-iters", "3", "--pi-iters", "3", "--v-iters", "3", "--batch-size", "32", "--n-eval-episodes", "2"]
+
+
+def only_run_dir(cwd):
+    dirs = glob.glob(os.path.join(cwd, "runs", "*"))
+    assert len(dirs) == 1, dirs
+    return dirs[0]
+
+
+@pytest.mark.parametrize("env_id,runs_as", [("FetchReach-v4", "FetchReach-v4"), ("FetchPush-v2", "FetchPush-v4"),
+                                            ("FetchPickAndPlace-v3", "FetchPickAndPlace-v4"),
+                                            ("FetchSlide-v4", "FetchSlide-v4")])
+def test_tiny_run_writes_outputs_and_the_saved_model_evaluates(run, tmp_path, env_id, runs_as):
+    p = run("ppgi_her.py", "--env-id", env_id, "--save-model", *TINY)
+    assert p.returncode == 0, p.stderr
+    assert (f"{env_id} runs as {runs_as}" in p.stderr) == (env_id != runs_as)
+    d = only_run_dir(tmp_path)
+    assert os.path.basename(d).startswith(f"{runs_as}__ppgi_her__1__")
+    cfg = json.load(open(os.path.join(d, "config.json")))
+    assert cfg["env_id"] == runs_as and cfg["nu"] == (0.4 if "Reach" in runs_as else 0.8)
+    rows = list(csv.DictReader(open(os.path.join(d, "progress.csv"))))
+    assert [int(r["global_step"]) for r in rows] == [100, 200, 300]
+    assert [r["eval/success_rate"] != "" for r in rows] == [False, True, True]  # every epoch and at the end
+    assert float(rows[-1]["wall_time"]) > 0 and {"charts/SPS", "losses/qf_loss", "charts/nu"} <= set(rows[0])
+    assert glob.glob(os.path.join(d, "events.out.tfevents.*"))
+    model = os.path.join(d, "model.eqx")
+    assert os.path.getsize(model) > 0
+    e = run("ppgi_her.py", "--eval-model", model, "--n-eval-episodes", "2", "--num-envs", "1")
+    assert e.returncode == 0, e.stderr
+    assert re.search(r"success_rate=\d\.\d{3}", e.stdout), e.stdout
+
+
+def test_no_kernel_retraces_after_the_first_cycle(run, tmp_path):
+    """Three cycles (with an eval and an nu change) compile each update kernel exactly once."""
+    p = run("ppgi_her.py", "--env-id", "FetchReach-v4", "--nu", "1.0", "--nu-end", "0.0", "--nu-hold-epochs", "0",
+            "--nu-step-every", "1", *TINY, "--cycles-per-epoch", "1",
+            env={"JAX_LOG_COMPILES": "1"})
+    assert p.returncode == 0, p.stderr
+    rows = list(csv.DictReader(open(os.path.join(only_run_dir(tmp_path), "progress.csv"))))
+    assert [float(r["charts/nu"]) for r in rows] == pytest.approx([0.8, 0.6, 0.4])
+    compiled = re.findall(r"Finished XLA compilation of jit\((\w+)\)", p.stderr)
+    for kernel in ("critic_phase", "policy_phase", "value_phase", "advantages", "act_mean"):
+        assert compiled.count(kernel) == 1, (kernel, compiled.count(kernel))
+
+
+def test_script_copied_alone_into_an_empty_folder_runs(run, tmp_path):
+    lone = tmp_path / "elsewhere"
+    lone.mkdir()
+    shutil.copy(os.path.join(ROOT, "ppgi_her.py"), lone)
+    p = run(str(lone / "ppgi_her.py"), "--env-id", "FetchReach-v4", *TINY, cwd=lone)
+    assert p.returncode == 0, p.stderr
+    assert os.listdir(lone / "runs")
+
+
+BAD_INPUTS = [
+    (["--nu", "1.5"], "--nu must be in [0, 1]"),
+    (["--nu", "-0.1"], "--nu must be in [0, 1]"),
+    (["--nu", "abc"], "--nu"),
+    (["--nu-end", "2"], "--nu-end must be in [0, 1]"),
+    (["--env-id", "NoSuchEnv-v1"], "unknown env id 'NoSuchEnv-v1'"),
+    (["--env-id", "HalfCheetah-v5"], "not a Fetch goal task"),
+    (["--total-timesteps", "0"], "--total-timesteps must be positive"),
+    (["--total-timesteps", "1000"], "the minimum is episodes-per-cycle x 50 = 2500"),
+    (["--batch-size", "0"], "--batch-size must be positive"),
+    (["--num-envs", "-2"], "--num-envs must be positive"),
+    (["--num-envs", "3"], "must be a multiple of --num-envs"),
+    (["--episodes-per-cycle", "0"], "--episodes-per-cycle must be positive"),
+    (["--critic-iters", "0"], "--critic-iters must be positive"),
+    (["--buffer-size", "100"], "must hold one cycle"),
+    (["--policy-std", "0"], "--policy-std must be positive"),
+    (["--her-k", "-1"], "--her-k must be >= 0"),
+    (["--eta", "oldest"], "--eta"),
+    (["--no-such-flag"], "Unrecognized options"),
+    (["--eval-model", "missing/model.eqx"], "no saved model at missing/model.eqx"),
+]
+
+
+@pytest.mark.parametrize("args,message", BAD_INPUTS, ids=[" ".join(a) for a, _ in BAD_INPUTS])
+def test_bad_input_gets_one_clear_line(run, tmp_path, args, message):
+    p = run("ppgi_her.py", *args, timeout=120)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode != 0
+    assert len(lines) == 1 and lines[0].startswith("ppgi_her.py: error: ") and message in lines[0], p.stderr
+    assert not os.path.exists(tmp_path / "runs")  # nothing written
+
+
+def test_corrupt_or_foreign_saved_model_is_refused(run, tmp_path):
+    d = tmp_path / "runs" / "x"
+    d.mkdir(parents=True)
+    (d / "model.eqx").write_bytes(b"not a model")
+    p = run("ppgi_her.py", "--eval-model", str(d / "model.eqx"))
+    assert p.returncode != 0 and "is not the config of a ppgi_her.py run" in p.stderr
+    (d / "config.json").write_text(json.dumps({"script": "ppgi_her.py", "env_id": "FetchReach-v4", "policy_std": 0.4}))
+    p = run("ppgi_her.py", "--eval-model", str(d / "model.eqx"))
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode != 0 and len(lines) == 1 and "cannot load" in lines[0], p.stderr
+    assert (d / "model.eqx").read_bytes() == b"not a model"

@@ -1,0 +1,244 @@
+"""Unit tests of ppgi_her.py's pure pieces: HER sampling, normaliser, GAE, the interpolated policy loss."""
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ppgi_her as H
+
+T, OD, GD, AD = 5, 4, 3, 2
+
+
+@pytest.fixture(scope="module")
+def compute_reward():
+    H._register_robotics()
+    env = gym.make("FetchReach-v4")
+    yield env.unwrapped.compute_reward
+    env.close()
+
+
+def fill(buf, n_episodes, first_uid=0):
+    """Add episodes whose achieved goals encode (episode uid, state index): ag[e, k] = (uid, k, 0.01 k)."""
+    uid = first_uid + np.arange(n_episodes, dtype=np.float32)
+    k = np.arange(T + 1, dtype=np.float32)
+    ag = np.stack(np.broadcast_arrays(uid[:, None], k[None], 0.01 * k[None]), -1)
+    obs = np.concatenate([ag, np.zeros((n_episodes, T + 1, OD - GD), np.float32)], -1)
+    g = np.full((n_episodes, T, GD), 7.0, np.float32) + uid[:, None, None]
+    r = -np.ones((n_episodes, T), np.float32) * (1 + uid[:, None]) * 0.001  # distinct, recognisable rewards
+    buf.add(obs, ag, g, np.zeros((n_episodes, T, AD), np.float32), r)
+    return uid
+
+
+@pytest.mark.parametrize("wraps", [False, True])
+def test_her_relabels_with_future_goals_of_the_same_episode(compute_reward, wraps):
+    buf = H.EpisodeBuffer(8, T, OD, GD, AD)
+    fill(buf, 6)
+    if wraps:
+        fill(buf, 7, first_uid=100)  # the buffer holds 8: slots now mix the newest episodes of both adds
+        assert buf.size == 8 and buf.n_added == 13
+    rng = np.random.default_rng(0)
+    future_p = 1 - 1 / (1 + 8)
+    ep, t = buf.random_indices(rng, 20000)
+    tr = H.her_sample(buf, ep, t, rng, future_p, compute_reward)
+    slot_uid = buf.ag[ep, 0, 0]
+    assert np.array_equal(tr.obs[:, 0], slot_uid) and np.array_equal(tr.next_obs[:, 1], t + 1)
+    relabelled = ~np.all(tr.goal == buf.g[ep, t], -1)
+    # every relabelled goal is the achieved goal after a step t' >= t of the same stored episode
+    assert np.array_equal(tr.goal[relabelled, 0], slot_uid[relabelled])
+    k = tr.goal[relabelled, 1]
+    assert np.all(k >= t[relabelled] + 1) and np.all(k <= T)
+    assert np.allclose(tr.goal[relabelled, 2], 0.01 * k)
+    # goals t' = t (the very next achieved goal) and t' = T - 1 both occur
+    assert np.any(k == t[relabelled] + 1) and np.any(k == T)
+    # not relabelled: the env's goal and the env's reward
+    assert np.array_equal(tr.reward[~relabelled], buf.rewards[ep[~relabelled], t[~relabelled]])
+    # relabelled: the reward recomputed by the env's compute_reward from ag_{t+1} and the new goal
+    expect = compute_reward(buf.ag[ep, t + 1][relabelled], tr.goal[relabelled], None)
+    assert np.array_equal(tr.reward[relabelled], expect)
+    assert abs(relabelled.mean() - future_p) < 0.01
+
+
+def test_her_off_keeps_every_goal(compute_reward):
+    buf = H.EpisodeBuffer(4, T, OD, GD, AD)
+    fill(buf, 4)
+    rng = np.random.default_rng(1)
+    ep, t = buf.random_indices(rng, 1000)
+    tr = H.her_sample(buf, ep, t, rng, 0.0, compute_reward)
+    assert np.array_equal(tr.goal, buf.g[ep, t]) and np.array_equal(tr.reward, buf.rewards[ep, t])
+
+
+def test_random_indices_never_touch_unfilled_slots():
+    buf = H.EpisodeBuffer(10, T, OD, GD, AD)
+    fill(buf, 3)
+    ep, t = buf.random_indices(np.random.default_rng(0), 5000)
+    assert set(ep) == {0, 1, 2} and set(t) == set(range(T))
+
+
+def test_recent_indices_are_the_newest_transitions():
+    buf = H.EpisodeBuffer(4, T, OD, GD, AD)
+    fill(buf, 3)
+    fill(buf, 3, first_uid=10)  # wraps: slots 3, 0, 1 now hold uids 10, 11, 12
+    ep, t = buf.recent_indices(7)
+    uid, step = buf.ag[ep, 0, 0], t
+    # the newest 7 transitions: uid 12 steps 0..4 and uid 11 steps 3..4
+    got = sorted(zip(uid.tolist(), step.tolist()))
+    assert got == sorted([(12.0, s) for s in range(T)] + [(11.0, 3), (11.0, 4)])
+
+
+def test_normaliser_matches_numpy_over_all_data_seen():
+    rng = np.random.default_rng(0)
+    s = H.stats_init(3)
+    seen = []
+    for n in (1, 7, 100, 3):
+        x = rng.normal(5.0, 3.0, (n, 3)) * np.array([1.0, 10.0, 0.001])
+        seen.append(x)
+        s = H.stats_update(s, x)
+    allx = np.concatenate(seen)
+    assert s.count == len(allx)
+    np.testing.assert_allclose(s.mean, allx.mean(0), rtol=1e-10)
+    np.testing.assert_allclose(np.sqrt(s.var), allx.std(0), rtol=1e-10)
+    n = H.norm_params(s, s)
+    # the std floor (Appendix A.4): the third feature's std ~0.003 is raised to 0.01
+    np.testing.assert_allclose(np.asarray(n.obs_std), np.maximum(allx.std(0), 0.01), rtol=1e-6)
+    assert float(n.obs_std[2]) == pytest.approx(0.01)
+
+
+def test_normaliser_clipping():
+    s = H.stats_update(H.stats_init(2), np.array([[1e6, 0.0], [-1e6, 2.0]]))
+    assert s.mean[0] == 0.0 and np.sqrt(s.var[0]) == pytest.approx(200.0)  # raw values clipped to +-200
+    x = H.normalize(jnp.array([[1e9, 3.0], [-1e9, -1e9]]), jnp.array([0.0, 1.0]), jnp.array([1.0, 0.1]))
+    assert np.array_equal(np.asarray(x), [[5.0, 5.0], [-5.0, -5.0]])  # normalised values clipped to +-5
+
+
+def gae_reference(r, v, nv, term, done, gamma, lam):
+    """Plain-Python GAE and rewards-to-go for one env, time steps in order."""
+    adv, ret, a_next, g_next = [0.0] * len(r), [0.0] * len(r), 0.0, 0.0
+    for t in reversed(range(len(r))):
+        if done[t]:
+            a_next = 0.0
+            g_next = 0.0 if term[t] else nv[t]  # truncation: bootstrap with V(s_T) of the final obs
+        delta = r[t] + gamma * (0.0 if term[t] else nv[t]) - v[t]
+        a_next = delta + gamma * lam * a_next
+        g_next = r[t] + gamma * g_next
+        adv[t], ret[t] = a_next, g_next
+    return np.array(adv), np.array(ret)
+
+
+def test_gae_matches_python_reference_with_truncation_and_termination():
+    rng = np.random.default_rng(3)
+    n, B = 9, 3
+    r, v, nv = rng.normal(size=(n, B)), rng.normal(size=(n, B)), rng.normal(size=(n, B))
+    term, trunc = np.zeros((n, B)), np.zeros((n, B))
+    term[3, 0] = 1  # env 0: terminates at step 3, then a new episode truncated at the end
+    trunc[5, 1] = 1  # env 1: truncated at step 5 (bootstrap), new episode
+    trunc[-1] = 1  # every env is cut at the end of the batch
+    done = np.maximum(term, trunc)
+    adv, ret = H.gae(*(jnp.asarray(x, jnp.float32) for x in (r, v, nv, term, done)), 0.99, 0.95)
+    for b in range(B):
+        ea, er = gae_reference(r[:, b], v[:, b], nv[:, b], term[:, b], done[:, b], 0.99, 0.95)
+        np.testing.assert_allclose(np.asarray(adv[:, b]), ea, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(ret[:, b]), er, rtol=1e-5, atol=1e-5)
+
+
+def test_advantages_bootstrap_with_final_observation_value():
+    """A Fetch episode is truncated at T: its last delta uses V(s_T), not V(s_{T-1})."""
+    key = jax.random.PRNGKey(0)
+    _, _, value = H.build_models(OD, GD, AD, 0.4, key)
+    norm = H.norm_params(H.stats_init(OD), H.stats_init(GD))
+    obs = np.asarray(jax.random.normal(key, (2, T + 1, OD)))
+    goal, rew = np.ones((2, GD), np.float32), -np.ones((2, T), np.float32)
+    _, ret, v = H.advantages(value, norm, obs, goal, rew, 0.9, 0.95)
+    v_final = value(H.net_input(norm, jnp.asarray(obs[:, T]), jnp.asarray(goal)))
+    np.testing.assert_allclose(np.asarray(ret[-1]), -1 + 0.9 * np.asarray(v_final), rtol=1e-5)
+
+
+# ---------------------------------------------------------------- the interpolated policy loss (Eq. 36)
+def setup_loss(seed=0):
+    ka, kc, kc2, kx = jax.random.split(jax.random.PRNGKey(seed), 4)
+    actor, critic, _ = H.build_models(OD, GD, AD, 0.4, ka)
+    critic2 = H.Critic(OD + GD, AD, kc2)
+    x = jax.random.normal(kx, (64, OD + GD))
+    a = actor(x) + 0.3 * jax.random.normal(kc, (64, AD))
+    logp_old = H.log_prob(actor, x, a) + 0.05 * jax.random.normal(kx, (64,))  # a ratio away from 1
+    adv = jax.random.normal(kc2, (64,))
+    xq = jax.random.normal(kc, (32, OD + GD))
+    return actor, critic, critic2, x, a, logp_old, adv, xq
+
+
+def grad_at(actor, critic, x, a, logp_old, adv, xq, nu, b=None):
+    g = H.eqx.filter_grad(lambda m: H.policy_loss(m, critic, x, a, logp_old, adv, xq, nu, nu if b is None else b, 0.2)[0])
+    return g(actor)
+
+
+def flat(tree):
+    return jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(H.eqx.filter(tree, H.eqx.is_array))])
+
+
+@pytest.mark.parametrize("nu", [0.0, 0.3, 1.0])
+def test_policy_gradient_interpolates(nu):
+    actor, critic, _, x, a, lp, adv, xq = setup_loss()
+    g_ppo, g_q = flat(grad_at(actor, critic, x, a, lp, adv, xq, 0.0)), flat(grad_at(actor, critic, x, a, lp, adv, xq, 1.0))
+    g = flat(grad_at(actor, critic, x, a, lp, adv, xq, nu))
+    np.testing.assert_allclose(np.asarray(g), np.asarray((1 - nu) * g_ppo + nu * g_q), rtol=1e-4, atol=1e-6)
+    assert float(jnp.abs(g_ppo).max()) > 1e-4 and float(jnp.abs(g_q).max()) > 1e-4
+
+
+def test_nu_zero_is_ppo_and_ignores_the_critic():
+    actor, critic, critic2, x, a, lp, adv, xq = setup_loss(1)
+    g1, g2 = grad_at(actor, critic, x, a, lp, adv, xq, 0.0), grad_at(actor, critic2, x, a, lp, adv, xq, 0.0)
+    np.testing.assert_array_equal(np.asarray(flat(g1)), np.asarray(flat(g2)))
+
+    def ppo_clip(m):  # written independently: the PPO-clip surrogate of Schulman et al. (2017)
+        mu, ls = jax.vmap(m.mean)(x), m.log_std
+        logp = (-0.5 * ((a - mu) / jnp.exp(ls)) ** 2 - ls - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
+        r = jnp.exp(logp - lp)
+        return -jnp.mean(jnp.minimum(r * adv, jnp.clip(r, 0.8, 1.2) * adv))
+    np.testing.assert_allclose(np.asarray(flat(g1)), np.asarray(flat(H.eqx.filter_grad(ppo_clip)(actor))), rtol=1e-4, atol=1e-7)
+
+
+def test_q_term_does_not_move_log_std():
+    actor, critic, _, x, a, lp, adv, xq = setup_loss(2)
+    g = grad_at(actor, critic, x, a, lp, adv, xq, 1.0)
+    assert np.all(np.asarray(g.log_std) == 0.0)
+    assert float(jnp.abs(flat(g.mean)).max()) > 0
+
+
+def test_policy_phase_climbs_q_and_leaves_the_critic_alone():
+    actor, critic, _, x, a, lp, adv, xq = setup_loss(3)
+    norm = H.norm_params(H.stats_init(OD), H.stats_init(GD))
+    obs, goal = np.asarray(x[:, :OD]), np.asarray(x[:, OD:])
+    data = H.OnPolicyBatch(obs, goal, np.asarray(a), np.asarray(adv))
+    q_obs, q_goal = np.repeat(obs[None, :32], 10, 0), np.repeat(goal[None, :32], 10, 0)
+    opt = H.optax.adam(3e-3)
+    q_before = critic(x, a)
+    leaves_before = [np.array(leaf) for leaf in jax.tree.leaves(H.eqx.filter(critic, H.eqx.is_array))]
+    new_actor, _, stats = H.policy_phase(actor, opt.init(H.eqx.filter(actor, H.eqx.is_array)), critic, norm, data,
+                                         q_obs, q_goal, jnp.float32(1.0), jnp.float32(1.0), 0.2, 0.01, opt)
+    xq0 = H.net_input(norm, q_obs[0], q_goal[0])
+    assert float(critic(xq0, new_actor(xq0)).mean()) > float(critic(xq0, actor(xq0)).mean())  # ascends Q
+    assert int(stats["pi_iters"]) == 10  # nu = 1: no KL early stop
+    np.testing.assert_array_equal(np.asarray(critic(x, a)), np.asarray(q_before))
+    for b, l2 in zip(leaves_before, jax.tree.leaves(H.eqx.filter(critic, H.eqx.is_array))):
+        np.testing.assert_array_equal(b, np.asarray(l2))
+    assert np.array_equal(np.asarray(new_actor.log_std), np.asarray(actor.log_std))  # adv-free Q term only
+
+
+def test_kl_early_stop_when_nu_below_one():
+    actor, critic, _, x, a, lp, adv, xq = setup_loss(4)
+    norm = H.norm_params(H.stats_init(OD), H.stats_init(GD))
+    obs, goal = np.asarray(x[:, :OD]), np.asarray(x[:, OD:])
+    data = H.OnPolicyBatch(obs, goal, np.asarray(a), np.asarray(adv))
+    q_obs, q_goal = np.repeat(obs[None, :32], 40, 0), np.repeat(goal[None, :32], 40, 0)
+    opt = H.optax.adam(3e-2)  # big steps: the KL passes 1.5 x 0.01 within a few iterations
+    state = opt.init(H.eqx.filter(actor, H.eqx.is_array))
+    _, _, st = H.policy_phase(actor, state, critic, norm, data, q_obs, q_goal, jnp.float32(0.5), jnp.float32(0.5),
+                              0.2, 0.01, opt)
+    assert 0 < int(st["pi_iters"]) < 40 and float(st["approx_kl"]) <= 0.015
+
+
+def test_nu_schedule_follows_section_6_3_5():
+    args = H.Args(nu=1.0, nu_end=0.0, nu_hold_epochs=400, nu_step=0.2, nu_step_every=100)
+    got = [H.nu_at(e, args) for e in (0, 399, 400, 499, 500, 700, 800, 999)]
+    np.testing.assert_allclose(got, [1.0, 1.0, 0.8, 0.8, 0.6, 0.2, 0.0, 0.0], atol=1e-12)
+    assert H.nu_at(900, H.Args(nu=0.4)) == 0.4  # no nu_end: constant
