@@ -104,6 +104,9 @@ class Args:
     """evaluation episodes with the deterministic mean action, every epoch and at the end"""
 
 
+SCRIPT = "ppgi_her.py"  # the name in messages and in the saved config
+
+
 class UsageError(Exception):
     """Bad input: reported as one line on stderr with a non-zero exit."""
 
@@ -554,9 +557,9 @@ def evaluate_saved(args: Args):
         with open(cfg_path) as f:
             cfg = json.load(f)
         env_id = cfg["env_id"]
-        assert cfg["script"] == "ppgi_her.py"
+        assert cfg["script"] == SCRIPT
     except (OSError, ValueError, KeyError, AssertionError):
-        raise UsageError(f"{cfg_path} is missing or is not the config of a ppgi_her.py run") from None
+        raise UsageError(f"{cfg_path} is missing or is not the config of a {SCRIPT} run") from None
     env_id = resolve_env_id(env_id)
     num_envs = args.num_envs or math.gcd(args.n_eval_episodes, os.cpu_count() or 1)
     envs = make_vector_env(env_id, num_envs, args.seed)
@@ -587,7 +590,7 @@ def train(args: Args):
     except OSError as e:
         raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
     with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(asdict(args) | dict(script="ppgi_her.py", episode_steps=T), f, indent=2)
+        json.dump(asdict(args) | dict(script=SCRIPT, episode_steps=T), f, indent=2)
 
     envs = make_vector_env(args.env_id, args.num_envs, args.seed)  # fork the workers before JAX starts threads
     compute_reward = make_env(args.env_id)().unwrapped.compute_reward  # vectorised over a batch
@@ -706,7 +709,7 @@ def parse_args(argv=None) -> Args:
         if e.code:
             lines = [ln.strip("│╭╮╰╯─ ") for ln in err.getvalue().splitlines()[1:]]
             msg = " ".join(ln for ln in lines[:next((i for i, ln in enumerate(lines) if ln.startswith("──") or not ln), len(lines))])
-            print(f"ppgi_her.py: error: {msg}", file=sys.stderr)
+            print(f"{SCRIPT}: error: {msg}", file=sys.stderr)
         raise
 
 
@@ -715,7 +718,7 @@ def main(argv=None):
     try:
         return evaluate_saved(args) if args.eval_model else train(resolve_args(args))
     except UsageError as e:
-        print(f"ppgi_her.py: error: {e}", file=sys.stderr)
+        print(f"{SCRIPT}: error: {e}", file=sys.stderr)
         sys.exit(2)
 
 

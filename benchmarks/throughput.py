@@ -1,0 +1,91 @@
+"""Training throughput against the raw env rate, measured side by side in one run.
+
+For each env: (a) the raw rate of the scripts' own vector-env configuration stepping uniform random actions,
+no learning; (b) the script's steady-state training rate (first update round, which compiles, reported
+apart); (c) their ratio; (d) seconds per update round split into rollout / critic / policy / V / rest.
+
+    python benchmarks/throughput.py                       # FetchPush-v4 and HalfCheetah-v5, defaults
+    python benchmarks/throughput.py --rounds 6 --envs FetchReach-v4
+"""
+import argparse
+import csv
+import glob
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+
+def raw_rate(env_id, num_envs, steps):
+    """Random actions through the same vector env the training script builds."""
+    if env_id.startswith("Fetch"):
+        import ppgi_her as script
+        envs = script.make_vector_env(env_id, num_envs, 0)
+        T = 50
+    else:
+        import ppgi as script
+        envs, _ = script.make_vector_env(env_id, num_envs, 0)
+        T = None
+    rng = np.random.default_rng(0)
+    space = envs.single_action_space
+    n_vec = steps // num_envs
+    t0 = time.perf_counter()
+    for t in range(n_vec):
+        if T and t % T == 0:
+            envs.reset()  # the HER script's fixed-length episodes, all envs reset together
+        envs.step(rng.uniform(space.low, space.high, (num_envs, *space.shape)).astype(np.float32))
+    rate = n_vec * num_envs / (time.perf_counter() - t0)
+    envs.close()
+    return rate
+
+
+def training(env_id, rounds, extra):
+    """Run the script for `rounds` update rounds; per-round times come from its progress.csv."""
+    fetch = env_id.startswith("Fetch")
+    script = "ppgi_her.py" if fetch else "ppgi.py"
+    per_round = 2500 if fetch else 4000
+    with tempfile.TemporaryDirectory() as d:
+        cmd = [sys.executable, os.path.join(ROOT, script), "--env-id", env_id,
+               "--total-timesteps", str(rounds * per_round), *extra]
+        if fetch:
+            cmd += ["--cycles-per-epoch", str(rounds + 1)]  # no evaluation inside the timed rounds
+        else:
+            cmd += ["--eval-every", "0", "--n-eval-episodes", "1"]
+        p = subprocess.run(cmd, cwd=d, capture_output=True, text=True)
+        if p.returncode:
+            sys.exit(f"{script} failed: {p.stderr.strip().splitlines()[-1]}")
+        rows = list(csv.DictReader(open(glob.glob(os.path.join(d, "runs", "*", "progress.csv"))[0])))
+    wall = np.diff([0.0] + [float(r["wall_time"]) for r in rows])
+    steady = slice(1, len(rows) - (0 if fetch else 1))  # ppgi.py's last epoch also evaluates
+    phases = {k: np.mean([float(r[f"time/{k}"]) for r in rows[steady]]) for k in ("rollout", "critic", "policy", "value")}
+    phases["rest"] = wall[steady].mean() - sum(phases.values())
+    return dict(script=script, sps=per_round / wall[steady].mean(), first_round=wall[0],
+                compile=wall[0] - wall[steady].mean(), round=wall[steady].mean(), **phases)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--envs", nargs="+", default=["FetchPush-v4", "HalfCheetah-v5"])
+    ap.add_argument("--rounds", type=int, default=5, help="update rounds per training measurement (>= 3)")
+    ap.add_argument("--raw-steps", type=int, default=10000)
+    ap.add_argument("--num-envs", type=int, default=2)
+    a = ap.parse_args()
+    print(f"machine: {os.cpu_count()} cores; num_envs={a.num_envs}; {a.rounds} rounds per training run\n")
+    print("| env | script | raw env steps/s | training steps/s | ratio | s/round | rollout | critic | policy | V | rest | first round (compile) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for env_id in a.envs:
+        raw = raw_rate(env_id, a.num_envs, a.raw_steps)
+        tr = training(env_id, a.rounds, ["--num-envs", str(a.num_envs)])
+        print(f"| {env_id} | {tr['script']} | {raw:.0f} | {tr['sps']:.0f} | {tr['sps'] / raw:.2f} | {tr['round']:.2f} | "
+              f"{tr['rollout']:.2f} | {tr['critic']:.2f} | {tr['policy']:.2f} | {tr['value']:.2f} | {tr['rest']:.2f} | "
+              f"{tr['first_round']:.1f} s ({tr['compile']:.1f} s) |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,652 @@
+"""PPGI with the control variate on MuJoCo locomotion (thesis Sec. 5.2, Algorithm 2 with useCV, Eq. 35, 37).
+
+Each epoch the Gaussian policy collects 4000 steps (D), stores them in a replay buffer B, an off-policy critic
+Q_w is fit on B DDPG-style (one critic step per env step), and the policy follows
+
+    (1 - nu) * PPO-clip(A_hat - A_w)  +  1 * mean_j Q_w(s_j, mu_theta(s_j))              (Eq. 35)
+
+with the control variate A_w(s, a) = Q_w(s, a) - E_e[Q_w(s, mu(s) + e sigma)] (Eq. 37): the critic's estimate
+of the advantage is taken out of the PPO signal and added back, analytically in the mean, by the Q term.
+Usage: python ppgi_cv.py --env-id Ant-v5
+"""
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import re
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal, NamedTuple, Optional
+
+import equinox as eqx
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import tyro
+
+
+@dataclass
+class Args:
+    exp_name: str = "ppgi_cv"
+    """the name of this experiment (part of the run folder's name)"""
+    seed: int = 1
+    """seed of the experiment (envs, sampling and network initialisation)"""
+    env_id: str = "HalfCheetah-v5"
+    """a flat-observation MuJoCo task: HalfCheetah, Ant, Hopper, Walker2d, Reacher, InvertedPendulum,
+    InvertedDoublePendulum (older versions run as -v5)"""
+    total_timesteps: int = 1_000_000
+    """total environment steps of training (whole epochs: rounded down to a multiple of steps-per-epoch)"""
+    num_envs: Optional[int] = None
+    """env processes stepped in parallel; default: the largest divisor of steps-per-epoch <= CPU count"""
+    save_model: bool = False
+    """save policy and critic to the run folder (`model.eqx`) at the end"""
+    eval_model: Optional[str] = None
+    """path of a saved `model.eqx`: evaluate it (deterministic mean action) and exit without training"""
+
+    # Algorithm 2
+    nu: float = 0.2
+    """interpolation nu in [0, 1]: the PPO term's weight is 1 - nu; the Q term's is 1 with the CV (Alg. 2 line 16)"""
+    nu_end: Optional[float] = None
+    """nu annealing (Sec. 6.3.5): if set, hold nu for nu-hold-epochs, then step it toward nu-end"""
+    nu_hold_epochs: int = 100
+    """annealing: epochs at the start value of nu"""
+    nu_step: float = 0.2
+    """annealing: size of each change of nu"""
+    nu_step_every: int = 50
+    """annealing: epochs between two changes of nu"""
+    eta: Literal["random", "recent"] = "random"
+    """how the policy's Q-term states are drawn from B (Alg. 2 line 20, Sec. 6.2.2): uniformly, or the newest M"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.95
+    """GAE lambda"""
+    steps_per_epoch: int = 4000
+    """env steps in D per epoch (4 episodes x 1000 steps in the thesis), split over the envs"""
+    buffer_size: int = 1_000_000
+    """replay buffer capacity in transitions"""
+    critic_iters: int = 4000
+    """critic minibatch steps per epoch: one per env step, as IPG's authors did (Sec. 5.2.1)"""
+    batch_size: int = 64
+    """off-policy batch N of each critic step"""
+    policy_batch_size: int = 4000
+    """M: states drawn from B for the policy's Q term, afresh each policy step (Fig. 6 caption)"""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the off-policy critic Q_w"""
+    polyak: float = 0.999
+    """target network w' <- rho w' + (1 - rho) w, after every critic step (DDPG-style; Alg. 2 line 11)"""
+    policy_lr: float = 3e-4
+    """Adam learning rate of the policy"""
+    pi_iters: int = 80
+    """full-batch policy steps per epoch (thesis A.3)"""
+    clip_coef: float = 0.2
+    """PPO clip epsilon"""
+    target_kl: float = 0.01
+    """early-stop the policy steps when approx. KL > 1.5 x target-kl (spinningup's rule; only if nu < 1)"""
+    vf_lr: float = 1e-3
+    """Adam learning rate of the on-policy critic V_u"""
+    v_iters: int = 80
+    """full-batch V steps per epoch (thesis A.3)"""
+    log_std_init: float = -0.5
+    """initial log-std of the Gaussian policy (the original MuJoCo code's value)"""
+    n_eval_episodes: int = 10
+    """evaluation episodes with the deterministic mean action, at the end and every eval-every epochs"""
+    eval_every: int = 10
+    """epochs between two evaluations (0: only at the end)"""
+    cv_samples: int = 1
+    """antithetic pairs of draws e ~ N(0, I) that estimate the expectation of Eq. 37 (Qbar)"""
+
+
+SCRIPT = "ppgi_cv.py"  # the name in messages and in the saved config
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line on stderr with a non-zero exit."""
+
+
+LOCOMOTION_TASKS = ("HalfCheetah", "Ant", "Hopper", "Walker2d", "Reacher", "InvertedPendulum", "InvertedDoublePendulum")
+
+
+def resolve_env_id(env_id: str) -> str:
+    """Map older versions of the thesis' tasks to -v5 (v2/v3 need mujoco-py, which does not install)."""
+    m = re.fullmatch(r"(\w+)-v(\d+)", env_id)
+    if m and m.group(1) in LOCOMOTION_TASKS and int(m.group(2)) < 5:
+        new = f"{m.group(1)}-v5"
+        print(f"notice: {env_id} runs as {new} (the maintained MuJoCo-bindings version)", file=sys.stderr)
+        env_id = new
+    if env_id.startswith(("Fetch", "HandManipulate", "HandReach")):
+        raise UsageError(f"{env_id} is a goal task; use ppgi_her.py for goal tasks (hindsight PPGI)")
+    try:
+        spec = gym.spec(env_id)
+        env = gym.make(env_id)
+    except gym.error.Error as e:
+        raise UsageError(f"unknown env id {env_id!r}: {e}") from None
+    flat = isinstance(env.observation_space, gym.spaces.Box) and len(env.observation_space.shape) == 1
+    continuous = isinstance(env.action_space, gym.spaces.Box)
+    env.close()
+    if isinstance(env.observation_space, gym.spaces.Dict):
+        raise UsageError(f"{env_id} has dict (goal) observations; use ppgi_her.py for goal tasks")
+    if not (flat and continuous):
+        raise UsageError(f"{env_id} needs a flat Box observation and a Box action space")
+    return spec.id
+
+
+def make_env(env_id: str):
+    def thunk():
+        return gym.make(env_id)
+    return thunk
+
+
+# ---------------------------------------------------------------- networks
+class Actor(eqx.Module):
+    """Gaussian policy: 64x64 tanh mean network and a state-independent trainable log-std."""
+    mean: eqx.nn.MLP
+    log_std: jax.Array
+
+    def __init__(self, in_dim, act_dim, log_std, key):
+        self.mean = eqx.nn.MLP(in_dim, act_dim, 64, 2, activation=jax.nn.tanh, key=key)
+        self.log_std = jnp.full(act_dim, log_std, jnp.float32)
+
+    def __call__(self, x):
+        return jax.vmap(self.mean)(x)
+
+
+class Critic(eqx.Module):
+    """Off-policy critic Q_w(s, a): 100x100 ReLU."""
+    net: eqx.nn.MLP
+
+    def __init__(self, in_dim, act_dim, key):
+        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", 100, 2, activation=jax.nn.relu, key=key)
+
+    def __call__(self, x, a):
+        return jax.vmap(self.net)(jnp.concatenate([x, a], -1))
+
+
+class Value(eqx.Module):
+    """On-policy critic V_u(s): 64x64 tanh."""
+    net: eqx.nn.MLP
+
+    def __init__(self, in_dim, key):
+        self.net = eqx.nn.MLP(in_dim, "scalar", 64, 2, activation=jax.nn.tanh, key=key)
+
+    def __call__(self, x):
+        return jax.vmap(self.net)(x)
+
+
+def log_prob(actor, x, a):
+    mu, log_std = actor(x), actor.log_std
+    return jnp.sum(-0.5 * ((a - mu) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi), -1)
+
+
+# ---------------------------------------------------------------- replay buffer B, kept on the device
+class Transition(NamedTuple):
+    obs: jax.Array
+    action: jax.Array      # the executed action clip(a, low, high): what the env saw, what Q_w is fit on
+    reward: jax.Array
+    next_obs: jax.Array    # the true next state, the final observation where an episode ended
+    terminated: jax.Array  # 1 only for a true terminal state: no bootstrap in the Q target
+
+
+class Buffer(NamedTuple):
+    data: Transition  # fixed capacity, so the kernels that read it never recompile
+    ptr: jax.Array
+    size: jax.Array
+
+
+def buffer_init(capacity, obs_dim, act_dim) -> Buffer:
+    z = lambda *s: jnp.zeros((capacity, *s), jnp.float32)
+    return Buffer(Transition(z(obs_dim), z(act_dim), z(), z(obs_dim), z()), jnp.int32(0), jnp.int32(0))
+
+
+@eqx.filter_jit(donate="all")
+def buffer_add(buf: Buffer, batch: Transition) -> Buffer:
+    """Alg. 2 line 9: B = B u D, in place (donated), overwriting the oldest transitions when full."""
+    capacity, n = buf.data.reward.shape[0], batch.reward.shape[0]
+    idx = (buf.ptr + jnp.arange(n)) % capacity
+    data = jax.tree.map(lambda d, x: d.at[idx].set(x), buf.data, batch)
+    return Buffer(data, (buf.ptr + n) % capacity, jnp.minimum(buf.size + n, capacity))
+
+
+def sample_indices(key, buf: Buffer, n, recent=False):
+    """eta = random: n indices uniform over the filled part of B; eta = recent: the newest n transitions."""
+    capacity = buf.data.reward.shape[0]
+    if recent:
+        return (buf.ptr - jnp.minimum(n, buf.size) + jnp.arange(n) % jnp.minimum(n, buf.size)) % capacity
+    return jax.random.randint(key, (n,), 0, buf.size)
+
+
+# ---------------------------------------------------------------- GAE and returns (Alg. 2 line 12, Eq. 32)
+def gae(rewards, values, next_values, terminated, dones, gamma, lam):
+    """Time-major [T, B]. next_values[t] = V(s_{t+1}) of the true next state, so a truncated step bootstraps
+    with V(s_T) of the final observation; a terminated one does not. Returns (advantages, returns-to-go)."""
+    def step(carry, x):
+        adv_next, ret_next = carry
+        r, v, nv, term, done = x
+        delta = r + gamma * (1 - term) * nv - v
+        adv = delta + gamma * lam * (1 - done) * adv_next
+        ret = r + gamma * (1 - term) * jnp.where(done, nv, ret_next)
+        return (adv, ret), (adv, ret)
+    init = (jnp.zeros_like(rewards[0]), jnp.zeros_like(rewards[0]))
+    _, (adv, ret) = jax.lax.scan(step, init, (rewards, values, next_values, terminated, dones), reverse=True)
+    return adv, ret
+
+
+# ---------------------------------------------------------------- jitted update kernels: one lax.scan per phase
+def _tree_where(cond, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def q_loss(critic, x, a, y):
+    return jnp.mean((critic(x, a) - y) ** 2)  # Eq. 27
+
+
+def q_target(critic_target, actor, b: Transition, gamma):
+    """Alg. 2 line 10 as written: y = r + gamma (1 - terminated) Q_w'(s', mu_theta_k(s')) with the CURRENT
+    policy mean, no target actor. A truncated transition bootstraps; only a true terminal does not."""
+    return b.reward + gamma * (1 - b.terminated) * critic_target(b.next_obs, actor(b.next_obs))
+
+
+@eqx.filter_jit
+def critic_phase(critic, critic_target, opt_state, actor, buf: Buffer, key, iters, batch_size, gamma, polyak, opt):
+    """Alg. 2 lines 10-11: `iters` Adam steps on minibatches drawn uniformly from B, with a Polyak update of
+    the target after every step (DDPG-style)."""
+    params, static = eqx.partition(critic, eqx.is_array)
+
+    def step(carry, k):
+        params, target, opt_state = carry
+        b = jax.tree.map(lambda d: d[sample_indices(k, buf, batch_size)], buf.data)
+        y = q_target(eqx.combine(target, static), actor, b, gamma)
+        loss, grads = eqx.filter_value_and_grad(q_loss)(eqx.combine(params, static), b.obs, b.action,
+                                                        jax.lax.stop_gradient(y))
+        updates, opt_state = opt.update(grads, opt_state, params)
+        params = eqx.apply_updates(params, updates)
+        target = jax.tree.map(lambda t, w: polyak * t + (1 - polyak) * w, target, params)  # Alg. 2 line 11
+        return (params, target, opt_state), loss
+
+    init = (params, eqx.filter(critic_target, eqx.is_array), opt_state)
+    (params, target, opt_state), losses = jax.lax.scan(step, init, jax.random.split(key, iters))
+    return eqx.combine(params, static), eqx.combine(target, static), opt_state, losses.mean()
+
+
+class OnPolicyBatch(NamedTuple):
+    """D flattened to [steps, ...]: obs, the unclipped sampled action, the learning signal l."""
+    obs: jax.Array
+    action: jax.Array
+    signal: jax.Array
+
+
+def policy_loss(actor, critic, x, a, logp_old, signal, xq, nu, b, clip_coef):
+    """Eq. 36: -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j)). Q_w is not differentiated
+    (only `actor` is), and the Q term reaches the mean network only: log-std does not enter mu."""
+    logp = log_prob(actor, x, a)
+    ratio = jnp.exp(logp - logp_old)
+    ppo = jnp.mean(jnp.minimum(ratio * signal, jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef) * signal))
+    q = jnp.mean(critic(xq, actor(xq)))
+    aux = dict(approx_kl=jnp.mean(logp_old - logp), clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef),
+               ppo_objective=ppo, q_objective=q)
+    return -(1 - nu) * ppo - b * q, aux
+
+
+@eqx.filter_jit
+def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key, nu, b, iters, m, recent,
+                 clip_coef, target_kl, opt):
+    """Alg. 2 lines 20-21: `iters` full-batch Adam steps, a fresh draw of M states from B per step by eta.
+    Early stop when approx. KL > 1.5 x target (only if nu < 1)."""
+    logp_old = jax.lax.stop_gradient(log_prob(actor, data.obs, data.action))
+    params, static = eqx.partition(actor, eqx.is_array)
+
+    def step(carry, k):
+        params, opt_state, stopped = carry
+        xq = buf.data.obs[sample_indices(k, buf, m, recent)]
+        (loss, aux), grads = eqx.filter_value_and_grad(policy_loss, has_aux=True)(
+            eqx.combine(params, static), critic, data.obs, data.action, logp_old, data.signal, xq, nu, b, clip_coef)
+        stopped = stopped | ((aux["approx_kl"] > 1.5 * target_kl) & (nu < 1))
+        updates, new_opt_state = opt.update(grads, opt_state, params)
+        params, opt_state = _tree_where(stopped, (params, opt_state), (eqx.apply_updates(params, updates), new_opt_state))
+        return (params, opt_state, stopped), (loss, aux, ~stopped)
+
+    init = (params, opt_state, jnp.array(False))
+    (params, opt_state, _), (loss, aux, active) = jax.lax.scan(step, init, jax.random.split(key, iters))
+    n = active.sum()
+    stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()} | dict(
+        approx_kl=aux["approx_kl"][jnp.maximum(n - 1, 0)], policy_loss=loss[0], pi_iters=n)  # KL where it stopped
+    return eqx.combine(params, static), opt_state, stats
+
+
+@eqx.filter_jit
+def value_phase(value, opt_state, obs, returns, iters, opt):
+    """Alg. 2 line 22, Eq. 32: `iters` full-batch steps of MSE to the discounted returns-to-go."""
+    params, static = eqx.partition(value, eqx.is_array)
+
+    def step(carry, _):
+        params, opt_state = carry
+        loss, grads = eqx.filter_value_and_grad(lambda v: jnp.mean((v(obs) - returns) ** 2))(eqx.combine(params, static))
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return (eqx.apply_updates(params, updates), opt_state), loss
+
+    (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), None, length=iters)
+    return eqx.combine(params, static), opt_state, losses[0]
+
+
+@eqx.filter_jit
+def advantages(value, d, gamma, lam):
+    """GAE over D (time-major [S, N] per env; the epoch's last step bootstraps as a truncation), with the
+    advantages normalised over the batch. Returns flat [S*N] advantages and returns-to-go."""
+    S, N = d.reward.shape
+    v = value(d.obs.reshape(S * N, -1)).reshape(S, N)
+    nv = value(d.next_obs.reshape(S * N, -1)).reshape(S, N)
+    dones = d.done.at[-1].set(1.0)  # the batch ends mid-episode: bootstrap there with V(s')
+    adv, ret = gae(d.reward, v, nv, d.terminated, dones, gamma, lam)
+    return ((adv - adv.mean()) / (adv.std() + 1e-8)).reshape(-1), ret.reshape(-1)
+
+
+def q_bar(critic, actor, obs, key, n_samples):
+    """Eq. 37: Qbar(s) = E_{e~N(0,I)}[Q_w(s, mu(s) + e sigma)], over n_samples antithetic pairs (e, -e): exact
+    for a critic linear in the action, and lower variance than 2 n_samples independent draws."""
+    mu, sigma = actor(obs), jnp.exp(actor.log_std)
+    eps = jax.random.normal(key, (n_samples, *mu.shape))
+    return jnp.mean(jax.vmap(lambda e: (critic(obs, mu + e * sigma) + critic(obs, mu - e * sigma)) / 2)(eps), 0)
+
+
+@eqx.filter_jit
+def control_variate(critic, actor, obs, action, key, n_samples):
+    """Alg. 2 lines 14-15: A_w = Q_w(s, a) - Qbar(s), a constant of the policy update (no gradient flows
+    through it). `action` is the unclipped sample, drawn from the same Gaussian Qbar averages over, so that
+    E_{a~pi}[A_w] = 0; Q_w sees actions beyond the bounds only as far as that Gaussian reaches."""
+    return jax.lax.stop_gradient(critic(obs, action) - q_bar(critic, actor, obs, key, n_samples))
+
+
+@eqx.filter_jit
+def act_mean(actor, obs):
+    return actor(obs)
+
+
+def nu_at(epoch, args) -> float:
+    """Sec. 6.3.5 annealing: hold nu for nu_hold_epochs, then move it by nu_step every nu_step_every epochs."""
+    if args.nu_end is None or epoch < args.nu_hold_epochs:
+        return args.nu
+    k = (epoch - args.nu_hold_epochs) // args.nu_step_every + 1
+    return max(args.nu_end, args.nu - k * args.nu_step) if args.nu_end < args.nu else min(args.nu_end, args.nu + k * args.nu_step)
+
+
+# ---------------------------------------------------------------- rollouts and evaluation (CPU MuJoCo)
+class Rollout(NamedTuple):
+    """D, time-major [S, N, ...] for S vector steps of N envs."""
+    obs: np.ndarray
+    action: np.ndarray       # the sample, for the PPO ratio
+    action_exec: np.ndarray  # clip(sample, low, high), sent to the env and stored in B
+    reward: np.ndarray
+    next_obs: np.ndarray     # the final observation where an episode ended (never the reset observation)
+    terminated: np.ndarray
+    done: np.ndarray         # terminated or truncated: the GAE recursion stops here
+
+
+def collect(envs, policy, obs, S, ep_ret, ep_len, finished):
+    """S vector steps from `obs`. The envs reset in the same step an episode ends (SAME_STEP autoreset), so
+    no stored transition crosses a reset; finished episodes' (return, length) go to `finished`."""
+    n, od = obs.shape
+    ad = envs.single_action_space.shape[0]
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+    f32 = lambda *s: np.zeros((S, n, *s), np.float32)
+    d = Rollout(f32(od), f32(ad), f32(ad), f32(), f32(od), f32(), f32())
+    for t in range(S):
+        d.obs[t] = obs
+        a = policy(obs)
+        d.action[t], d.action_exec[t] = a, np.clip(a, low, high)
+        obs, rew, term, trunc, info = envs.step(d.action_exec[t])
+        obs = obs.astype(np.float32)  # float64 -> float32 at the boundary
+        d.reward[t], d.terminated[t], d.done[t] = rew, term, term | trunc
+        d.next_obs[t] = obs
+        ep_ret += rew
+        ep_len += 1
+        for i in np.flatnonzero(term | trunc):
+            d.next_obs[t, i] = info["final_obs"][i]
+            finished.append((float(ep_ret[i]), int(ep_len[i])))
+            ep_ret[i], ep_len[i] = 0.0, 0
+    return d, obs
+
+
+def make_policy(actor, rng, deterministic=False):
+    """Behaviour policy on the host: one jitted mean call per vector step, the noise from numpy's rng."""
+    std = np.exp(np.asarray(actor.log_std))
+
+    def policy(obs):
+        mu = np.asarray(act_mean(actor, obs))
+        return mu if deterministic else mu + std * rng.standard_normal(mu.shape).astype(np.float32)
+    return policy
+
+
+def evaluate(env, actor, n_episodes):
+    """Mean return and length of n episodes with the deterministic mean action, on a separate env."""
+    policy, returns, lengths = make_policy(actor, None, deterministic=True), [], []
+    low, high = env.action_space.low, env.action_space.high
+    for _ in range(n_episodes):
+        o, _ = env.reset()
+        done, ret, length = False, 0.0, 0
+        while not done:
+            o, r, term, trunc, _ = env.step(np.clip(policy(o[None].astype(np.float32))[0], low, high))
+            done, ret, length = term or trunc, ret + float(r), length + 1
+        returns.append(ret)
+        lengths.append(length)
+    return dict(episodic_return=float(np.mean(returns)), episodic_length=float(np.mean(lengths)))
+
+
+# ---------------------------------------------------------------- set-up, checks, saving
+def resolve_args(args: Args) -> Args:
+    """Validate the input and fill the defaults that depend on the machine."""
+    def check(ok, msg):
+        if not ok:
+            raise UsageError(msg)
+    for name in ("total_timesteps", "steps_per_epoch", "buffer_size", "critic_iters", "batch_size",
+                 "policy_batch_size", "pi_iters", "v_iters", "n_eval_episodes", "nu_step_every", "num_envs"):
+        v = getattr(args, name)
+        check(v is None or v > 0, f"--{name.replace('_', '-')} must be positive, got {v}")
+    for name in ("critic_lr", "policy_lr", "vf_lr", "clip_coef", "target_kl", "nu_step"):
+        check(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    check(args.cv_samples > 0, f"--cv-samples must be positive, got {args.cv_samples}")
+    check(args.eval_every >= 0, f"--eval-every must be >= 0, got {args.eval_every}")
+    for name in ("nu", "nu_end", "gamma", "gae_lambda", "polyak"):
+        v = getattr(args, name)
+        check(v is None or 0.0 <= v <= 1.0, f"--{name.replace('_', '-')} must be in [0, 1], got {v}")
+    env_id = resolve_env_id(args.env_id)
+    S = args.steps_per_epoch
+    num_envs = args.num_envs or max(d for d in range(1, min(S, os.cpu_count() or 1) + 1) if S % d == 0)
+    check(S % num_envs == 0, f"--steps-per-epoch ({S}) must be a multiple of --num-envs ({num_envs})")
+    check(args.total_timesteps >= S, f"--total-timesteps {args.total_timesteps} is below one epoch; "
+          f"the minimum is steps-per-epoch = {S}")
+    check(args.buffer_size >= S, f"--buffer-size {args.buffer_size} must hold one epoch ({S} transitions)")
+    return Args(**asdict(args) | dict(env_id=env_id, num_envs=num_envs))
+
+
+def make_vector_env(env_id, num_envs, seed):
+    fns = [make_env(env_id) for _ in range(num_envs)]
+    mode = gym.vector.AutoresetMode.SAME_STEP  # the final obs comes in info["final_obs"], the reset obs as obs
+    envs = (gym.vector.SyncVectorEnv(fns, autoreset_mode=mode) if num_envs == 1
+            else gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode, context="fork"))
+    obs, _ = envs.reset(seed=seed)  # seeds env i with seed + i
+    return envs, obs.astype(np.float32)
+
+
+def build_models(obs_dim, act_dim, log_std_init, key):
+    ka, kc, kv = jax.random.split(key, 3)
+    return Actor(obs_dim, act_dim, log_std_init, ka), Critic(obs_dim, act_dim, kc), Value(obs_dim, kv)
+
+
+def save_model(path, actor, critic):
+    tmp = path + ".tmp"
+    eqx.tree_serialise_leaves(tmp, (actor, critic))
+    os.replace(tmp, path)  # atomic: no half-written model survives a kill
+
+
+def evaluate_saved(args: Args):
+    """--eval-model: rebuild the networks from the run's config.json, load the weights and evaluate."""
+    path = args.eval_model
+    cfg_path = os.path.join(os.path.dirname(os.path.abspath(path)), "config.json")
+    if not os.path.isfile(path):
+        raise UsageError(f"no saved model at {path}")
+    try:
+        with open(cfg_path) as f:
+            cfg = json.load(f)
+        env_id = cfg["env_id"]
+        assert cfg["script"] == SCRIPT
+    except (OSError, ValueError, KeyError, AssertionError):
+        raise UsageError(f"{cfg_path} is missing or is not the config of a {SCRIPT} run") from None
+    env = gym.make(resolve_env_id(env_id))
+    env.reset(seed=args.seed)
+    actor, critic, _ = build_models(env.observation_space.shape[0], env.action_space.shape[0], 0.0,
+                                    jax.random.PRNGKey(0))
+    try:
+        actor, critic = eqx.tree_deserialise_leaves(path, (actor, critic))
+    except Exception as e:  # a truncated or foreign file
+        raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
+    res = evaluate(env, actor, args.n_eval_episodes)
+    env.close()
+    print(f"{env_id} {path}: episodic_return={res['episodic_return']:.2f} "
+          f"episodic_length={res['episodic_length']:.1f} over {args.n_eval_episodes} episodes")
+    return res
+
+
+# ---------------------------------------------------------------- training loop (Algorithm 2)
+def train(args: Args):
+    S = args.steps_per_epoch // args.num_envs  # vector steps per epoch
+    num_epochs = args.total_timesteps // args.steps_per_epoch
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+    try:
+        os.makedirs(run_dir)
+    except OSError as e:
+        raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(asdict(args) | dict(script=SCRIPT), f, indent=2)
+
+    envs, obs = make_vector_env(args.env_id, args.num_envs, args.seed)  # fork before JAX starts threads
+    eval_env = gym.make(args.env_id)
+    eval_env.reset(seed=args.seed + 10_000)
+    od, ad = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    rng = np.random.default_rng(args.seed)
+    key, model_key = jax.random.split(jax.random.PRNGKey(args.seed))
+    actor, critic, value = build_models(od, ad, args.log_std_init, model_key)
+    critic_target = critic
+    pi_opt, q_opt, v_opt = optax.adam(args.policy_lr), optax.adam(args.critic_lr), optax.adam(args.vf_lr)
+    pi_state, q_state, v_state = (o.init(eqx.filter(m, eqx.is_array)) for o, m in
+                                  ((pi_opt, actor), (q_opt, critic), (v_opt, value)))
+    buf = buffer_init(args.buffer_size, od, ad)
+    ep_ret, ep_len, finished = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64), []
+
+    from tensorboardX import SummaryWriter  # noqa: PLC0415 - only a training run writes events
+    from tqdm import tqdm  # noqa: PLC0415
+    writer = SummaryWriter(run_dir)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    csv_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
+    csv_writer = None
+    bar = tqdm(total=num_epochs * args.steps_per_epoch, unit="step", disable=not sys.stderr.isatty(), dynamic_ncols=True)
+    print(f"{args.env_id}: {num_epochs} epochs x {args.steps_per_epoch} steps, {args.num_envs} envs, nu={args.nu}, "
+          f"run folder {run_dir}", file=sys.stderr)
+    start, global_step, last_return = time.time(), 0, float("nan")
+
+    for epoch in range(num_epochs):
+        nu = nu_at(epoch, args)
+        t0 = time.time()
+        n_done = len(finished)
+        d, obs = collect(envs, make_policy(actor, rng), obs, S, ep_ret, ep_len, finished)  # Alg. 2 line 8
+        global_step += args.steps_per_epoch
+        t_rollout = time.time() - t0
+
+        flat = lambda x: x.reshape(S * args.num_envs, *x.shape[2:])
+        buf = buffer_add(buf, Transition(flat(d.obs), flat(d.action_exec), flat(d.reward), flat(d.next_obs),
+                                         flat(d.terminated)))  # Alg. 2 line 9
+        t0 = time.time()
+        key, kq, kp, kc = jax.random.split(key, 4)
+        critic, critic_target, q_state, qf_loss = critic_phase(critic, critic_target, q_state, actor, buf, kq,
+                                                               args.critic_iters, args.batch_size, args.gamma,
+                                                               args.polyak, q_opt)
+        qf_loss = float(qf_loss)
+        t_critic = time.time() - t0
+
+        t0 = time.time()
+        adv, ret = advantages(value, d, args.gamma, args.gae_lambda)
+        nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
+        # SPEC 3.5-6: A_hat is normalised over the batch, then the critic's A_w (in reward units) is subtracted.
+        a_w = control_variate(critic, actor, flat(d.obs), flat(d.action), kc, args.cv_samples)
+        data = OnPolicyBatch(flat(d.obs), flat(d.action), adv - a_w)  # Alg. 2 line 16: l = A_hat - A_w, b = 1
+        actor, pi_state, pstats = policy_phase(actor, pi_state, critic, data, buf, kp, nu_j, jnp.float32(1.0),
+                                               args.pi_iters, args.policy_batch_size, args.eta == "recent", args.clip_coef,
+                                               args.target_kl, pi_opt)
+        pstats = {k: float(v) for k, v in pstats.items()}
+        t_policy = time.time() - t0
+
+        t0 = time.time()
+        value, v_state, v_loss = value_phase(value, v_state, data.obs, ret, args.v_iters, v_opt)
+        v_loss = float(v_loss)
+        t_value = time.time() - t0
+
+        is_eval = epoch == num_epochs - 1 or (args.eval_every and (epoch + 1) % args.eval_every == 0)
+        ev = evaluate(eval_env, actor, args.n_eval_episodes) if is_eval else {}
+        new = finished[n_done:]
+        if new:
+            last_return = float(np.mean([r for r, _ in new]))
+        sps = global_step / (time.time() - start)
+        row = {"global_step": global_step, "epoch": epoch, "wall_time": round(time.time() - start, 3),
+               "charts/nu": nu, "charts/episodic_return": last_return if new else "",
+               "charts/episodic_length": float(np.mean([n for _, n in new])) if new else "",
+               "charts/episodes": len(new),
+               "eval/episodic_return": ev.get("episodic_return", ""),
+               "losses/qf_loss": qf_loss, "losses/cv_abs_mean": float(jnp.abs(a_w).mean()), "losses/value_loss": v_loss,
+               **{f"losses/{k}": v for k, v in pstats.items()},
+               "charts/policy_std": float(np.exp(np.asarray(actor.log_std)).mean()), "charts/SPS": int(sps),
+               "time/rollout": t_rollout, "time/critic": t_critic, "time/policy": t_policy, "time/value": t_value}
+        for k, v in row.items():
+            if k not in ("global_step", "epoch", "wall_time") and v != "":
+                writer.add_scalar(k, v, global_step)
+        if csv_writer is None:
+            csv_writer = csv.DictWriter(csv_file, fieldnames=list(row))
+            csv_writer.writeheader()
+        csv_writer.writerow(row)
+        csv_file.flush()
+        bar.update(args.steps_per_epoch)
+        bar.set_postfix(SPS=int(sps), ret=f"{last_return:.1f}", nu=nu)
+        if bar.disable and (is_eval or epoch % 10 == 0):
+            print(f"epoch {epoch} step {global_step}: charts/episodic_return={last_return:.1f} "
+                  + (f"eval/episodic_return={ev['episodic_return']:.1f} " if ev else "") + f"SPS={int(sps)}",
+                  file=sys.stderr)
+
+    bar.close()
+    if args.save_model:
+        save_model(os.path.join(run_dir, "model.eqx"), actor, critic)
+        print(f"model saved to {os.path.join(run_dir, 'model.eqx')}", file=sys.stderr)
+    writer.close()
+    csv_file.close()
+    envs.close()
+    eval_env.close()
+    return run_dir
+
+
+def parse_args(argv=None) -> Args:
+    """tyro's parser, with its boxed error message condensed to one line on stderr."""
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        if e.code:
+            lines = [ln.strip("│╭╮╰╯─ ") for ln in err.getvalue().splitlines()[1:]]
+            msg = " ".join(ln for ln in lines[:next((i for i, ln in enumerate(lines) if ln.startswith("──") or not ln), len(lines))])
+            print(f"{SCRIPT}: error: {msg}", file=sys.stderr)
+        raise
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    try:
+        return evaluate_saved(args) if args.eval_model else train(resolve_args(args))
+    except UsageError as e:
+        print(f"{SCRIPT}: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

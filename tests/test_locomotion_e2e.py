@@ -1,0 +1,116 @@
+"""End-to-end runs of ppgi.py and ppgi_cv.py on the seven MuJoCo tasks of the thesis, as a user runs them."""
+import csv
+import glob
+import json
+import os
+import re
+import shutil
+
+import pytest
+
+from conftest import ROOT
+
+TASKS = ["HalfCheetah-v5", "Ant-v5", "Hopper-v5", "Walker2d-v5", "Reacher-v5", "InvertedPendulum-v5",
+         "InvertedDoublePendulum-v5"]
+TINY = ["--total-timesteps", "600", "--steps-per-epoch", "200", "--num-envs", "2", "--critic-iters", "20",
+        "--pi-iters", "3", "--v-iters", "3", "--policy-batch-size", "64", "--n-eval-episodes", "1", "--eval-every", "2"]
+
+
+def only_run_dir(cwd):
+    dirs = glob.glob(os.path.join(cwd, "runs", "*"))
+    assert len(dirs) == 1, dirs
+    return dirs[0]
+
+
+@pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py"])
+@pytest.mark.parametrize("env_id", TASKS)
+def test_short_run_writes_outputs_and_the_saved_model_evaluates(run, tmp_path, script, env_id):
+    p = run(script, "--env-id", env_id, "--save-model", *TINY)
+    assert p.returncode == 0, p.stderr
+    d = only_run_dir(tmp_path)
+    assert os.path.basename(d).startswith(f"{env_id}__{script[:-3]}__1__")
+    cfg = json.load(open(os.path.join(d, "config.json")))
+    assert cfg["env_id"] == env_id and cfg["script"] == script and cfg["nu"] == 0.2
+    rows = list(csv.DictReader(open(os.path.join(d, "progress.csv"))))
+    assert [int(r["global_step"]) for r in rows] == [200, 400, 600]
+    assert [r["eval/episodic_return"] != "" for r in rows] == [False, True, True]
+    assert {"charts/episodic_return", "losses/qf_loss", "time/critic", "wall_time"} <= set(rows[0])
+    assert glob.glob(os.path.join(d, "events.out.tfevents.*"))
+    e = run(script, "--eval-model", os.path.join(d, "model.eqx"), "--n-eval-episodes", "1")
+    assert e.returncode == 0, e.stderr
+    assert re.search(r"episodic_return=-?\d+\.\d\d", e.stdout)
+
+
+def test_old_env_ids_run_as_v5(run, tmp_path):
+    p = run("ppgi.py", "--env-id", "Hopper-v4", "--total-timesteps", "200", *TINY[2:])
+    assert p.returncode == 0, p.stderr
+    assert "Hopper-v4 runs as Hopper-v5" in p.stderr
+    assert json.load(open(os.path.join(only_run_dir(tmp_path), "config.json")))["env_id"] == "Hopper-v5"
+
+
+@pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py"])
+def test_no_kernel_retraces_after_the_first_epoch(run, tmp_path, script):
+    p = run(script, "--env-id", "Hopper-v5", *TINY, "--nu-end", "0.8", "--nu-hold-epochs", "1", "--nu-step-every", "1",
+            "--eta", "recent", env={"JAX_LOG_COMPILES": "1"})
+    assert p.returncode == 0, p.stderr
+    rows = list(csv.DictReader(open(os.path.join(only_run_dir(tmp_path), "progress.csv"))))
+    assert [float(r["charts/nu"]) for r in rows] == pytest.approx([0.2, 0.4, 0.6])
+    compiled = re.findall(r"Finished XLA compilation of jit\((\w+)\)", p.stderr)
+    kernels = ["critic_phase", "policy_phase", "value_phase", "advantages", "buffer_add"]
+    for kernel in kernels + (["control_variate"] if script == "ppgi_cv.py" else []):
+        assert compiled.count(kernel) == 1, (kernel, compiled.count(kernel))
+    assert compiled.count("act_mean") == 2  # one for the [num_envs] rollout batch, one for the [1] eval batch
+
+
+@pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py"])
+def test_script_copied_alone_into_an_empty_folder_runs(run, tmp_path, script):
+    lone = tmp_path / "elsewhere"
+    lone.mkdir()
+    shutil.copy(os.path.join(ROOT, script), lone)
+    p = run(str(lone / script), "--env-id", "InvertedPendulum-v5", *TINY, cwd=lone)
+    assert p.returncode == 0, p.stderr
+    assert os.listdir(lone / "runs")
+
+
+BAD_INPUTS = [
+    (["--nu", "1.01"], "--nu must be in [0, 1]"),
+    (["--nu", "-1"], "--nu must be in [0, 1]"),
+    (["--env-id", "FetchReach-v4"], "use ppgi_her.py"),
+    (["--env-id", "FetchPush-v2"], "use ppgi_her.py"),
+    (["--env-id", "NoSuchEnv-v0"], "unknown env id 'NoSuchEnv-v0'"),
+    (["--env-id", "CartPole-v1"], "needs a flat Box observation and a Box action space"),
+    (["--total-timesteps", "-5"], "--total-timesteps must be positive"),
+    (["--total-timesteps", "3999"], "the minimum is steps-per-epoch = 4000"),
+    (["--steps-per-epoch", "0"], "--steps-per-epoch must be positive"),
+    (["--batch-size", "0"], "--batch-size must be positive"),
+    (["--policy-batch-size", "0"], "--policy-batch-size must be positive"),
+    (["--num-envs", "3"], "must be a multiple of --num-envs"),
+    (["--buffer-size", "10"], "must hold one epoch"),
+    (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
+    (["--eta", "old"], "--eta"),
+    (["--eval-model", "nope.eqx"], "no saved model at nope.eqx"),
+]
+
+
+@pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py"])
+@pytest.mark.parametrize("args,message", BAD_INPUTS, ids=[" ".join(a) for a, _ in BAD_INPUTS])
+def test_bad_input_gets_one_clear_line(run, tmp_path, script, args, message):
+    p = run(script, *args, timeout=120)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode != 0
+    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") and message in lines[0], p.stderr
+    assert not os.path.exists(tmp_path / "runs")
+
+
+def test_cv_samples_must_be_positive(run, tmp_path):
+    p = run("ppgi_cv.py", "--cv-samples", "0")
+    assert p.returncode != 0 and p.stderr.strip() == "ppgi_cv.py: error: --cv-samples must be positive, got 0"
+
+
+def test_model_of_another_script_is_refused(run, tmp_path):
+    d = tmp_path / "runs" / "x"
+    d.mkdir(parents=True)
+    (d / "model.eqx").write_bytes(b"\x00" * 10)
+    (d / "config.json").write_text(json.dumps({"script": "ppgi_her.py", "env_id": "FetchReach-v4"}))
+    p = run("ppgi.py", "--eval-model", str(d / "model.eqx"))
+    assert p.returncode != 0 and "is not the config of a ppgi.py run" in p.stderr

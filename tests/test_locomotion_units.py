@@ -1,0 +1,241 @@
+"""Unit tests of ppgi.py and ppgi_cv.py: the interpolated gradient, the control variate, eta sampling,
+terminal handling in the Q target, GAE and the rollout."""
+import equinox as eqx
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ppgi
+import ppgi_cv
+import ppgi_her
+
+OD, AD = 5, 2
+SCRIPTS = [ppgi, ppgi_cv]
+
+
+def flat(tree):
+    return jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array))])
+
+
+def setup(module, seed=0, n=64):
+    ka, kx, kn, kq = jax.random.split(jax.random.PRNGKey(seed), 4)
+    actor, critic, _ = module.build_models(OD, AD, -0.5, ka)
+    x = jax.random.normal(kx, (n, OD))
+    a = actor(x) + 0.6 * jax.random.normal(kn, (n, AD))
+    logp_old = module.log_prob(actor, x, a) + 0.05 * jax.random.normal(kq, (n,))  # ratios away from 1
+    return actor, critic, x, a, logp_old, jax.random.normal(kq, (n,)), jax.random.normal(kn, (32, OD))
+
+
+def grad(module, actor, critic, x, a, lp, signal, xq, nu, b):
+    return flat(eqx.filter_grad(lambda m: module.policy_loss(m, critic, x, a, lp, signal, xq, nu, b, 0.2)[0])(actor))
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+@pytest.mark.parametrize("nu", [0.0, 0.2, 1.0])
+def test_gradient_is_the_interpolation_of_ppo_and_q_gradients(module, nu):
+    actor, critic, x, a, lp, adv, xq = setup(module)
+    g_ppo = grad(module, actor, critic, x, a, lp, adv, xq, 0.0, 0.0)
+    g_q = grad(module, actor, critic, x, a, lp, adv, xq, 1.0, 1.0)
+    g = grad(module, actor, critic, x, a, lp, adv, xq, nu, nu)
+    np.testing.assert_allclose(np.asarray(g), np.asarray((1 - nu) * g_ppo + nu * g_q), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_nu_zero_gradient_is_plain_ppo_clip(module):
+    actor, critic, x, a, lp, adv, xq = setup(module, 1)
+
+    def ppo_clip(m):  # written independently of the scripts
+        mu, ls = jax.vmap(m.mean)(x), m.log_std
+        logp = (-0.5 * ((a - mu) / jnp.exp(ls)) ** 2 - ls - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
+        r = jnp.exp(logp - lp)
+        return -jnp.mean(jnp.minimum(r * adv, jnp.clip(r, 0.8, 1.2) * adv))
+    expect = flat(eqx.filter_grad(ppo_clip)(actor))
+    np.testing.assert_allclose(np.asarray(grad(module, actor, critic, x, a, lp, adv, xq, 0.0, 0.0)),
+                               np.asarray(expect), rtol=1e-4, atol=1e-7)
+    other = module.Critic(OD, AD, jax.random.PRNGKey(9))
+    np.testing.assert_array_equal(np.asarray(grad(module, actor, other, x, a, lp, adv, xq, 0.0, 0.0)),
+                                  np.asarray(grad(module, actor, critic, x, a, lp, adv, xq, 0.0, 0.0)))
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_q_term_reaches_the_mean_network_only(module):
+    actor, critic, x, a, lp, adv, xq = setup(module, 2)
+    g = eqx.filter_grad(lambda m: module.policy_loss(m, critic, x, a, lp, adv, xq, 1.0, 1.0, 0.2)[0])(actor)
+    assert np.all(np.asarray(g.log_std) == 0.0) and float(jnp.abs(flat(g.mean)).max()) > 0
+
+
+# ---------------------------------------------------------------- the control variate (Eq. 37)
+class LinearCritic(eqx.Module):
+    w: jax.Array
+    v: jax.Array
+
+    def __call__(self, x, a):
+        return x @ self.w + a @ self.v
+
+
+class QuadraticCritic(eqx.Module):
+    c: jax.Array
+
+    def __call__(self, x, a):
+        return -jnp.sum((a - self.c) ** 2, -1) + x.sum(-1)
+
+
+class ZeroCritic(eqx.Module):
+    def __call__(self, x, a):
+        return jnp.zeros(x.shape[0])
+
+
+def test_qbar_is_exact_for_a_critic_linear_in_the_action():
+    actor, _, x, *_ = setup(ppgi_cv)
+    critic = LinearCritic(jnp.arange(OD, dtype=jnp.float32), jnp.array([1.5, -2.0]))
+    for n in (1, 3):
+        qbar = ppgi_cv.q_bar(critic, actor, x, jax.random.PRNGKey(n), n)
+        np.testing.assert_allclose(np.asarray(qbar), np.asarray(critic(x, actor(x))), rtol=1e-5, atol=1e-5)
+
+
+def test_qbar_approaches_the_gaussian_expectation_for_a_quadratic_critic():
+    actor, _, x, *_ = setup(ppgi_cv)
+    critic = QuadraticCritic(jnp.array([0.3, -0.2]))
+    sigma2 = jnp.exp(2 * actor.log_std)
+    exact = -jnp.sum((actor(x) - critic.c) ** 2 + sigma2, -1) + x.sum(-1)  # E[-(mu + e s - c)^2]
+    errors = [float(jnp.abs(ppgi_cv.q_bar(critic, actor, x, jax.random.PRNGKey(0), n) - exact).mean())
+              for n in (1, 64, 4096)]
+    assert errors[0] > errors[1] > errors[2] and errors[2] < 0.03 * float(sigma2.sum()), errors
+
+
+def test_cv_with_a_zero_critic_gives_ppgis_gradient():
+    actor, _, x, a, lp, adv, xq = setup(ppgi_cv, 3)
+    zero = ZeroCritic()
+    a_w = ppgi_cv.control_variate(zero, actor, x, a, jax.random.PRNGKey(0), 4)
+    assert np.all(np.asarray(a_w) == 0)
+    for nu in (0.0, 0.2, 0.7):
+        g_cv = grad(ppgi_cv, actor, zero, x, a, lp, adv - a_w, xq, nu, 1.0)  # Alg. 2 line 16: b = 1
+        g = grad(ppgi, actor, zero, x, a, lp, adv, xq, nu, nu)  # line 18: b = nu
+        np.testing.assert_allclose(np.asarray(g_cv), np.asarray(g), rtol=1e-6, atol=1e-8)
+
+
+def test_control_variate_is_q_minus_qbar_and_has_no_gradient():
+    actor, critic, x, a, *_ = setup(ppgi_cv, 4)
+    a_w = ppgi_cv.control_variate(critic, actor, x, a, jax.random.PRNGKey(1), 2)
+    np.testing.assert_allclose(np.asarray(a_w), np.asarray(critic(x, a) - ppgi_cv.q_bar(critic, actor, x, jax.random.PRNGKey(1), 2)),
+                               rtol=1e-5, atol=1e-5)
+    g = eqx.filter_grad(lambda m: ppgi_cv.control_variate(critic, m, x, a, jax.random.PRNGKey(1), 2).sum())(actor)
+    assert float(jnp.abs(flat(g)).max()) == 0.0
+
+
+# ---------------------------------------------------------------- replay buffer and eta
+def filled_buffer(module, capacity, n):
+    buf = module.buffer_init(capacity, OD, AD)
+    for start in range(0, n, 7):  # several adds, wrapping when n > capacity
+        k = min(7, n - start)
+        ids = jnp.arange(start, start + k, dtype=jnp.float32)
+        buf = module.buffer_add(buf, module.Transition(jnp.repeat(ids[:, None], OD, 1), jnp.zeros((k, AD)), ids,
+                                                       jnp.zeros((k, OD)), jnp.zeros(k)))
+    return buf
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+@pytest.mark.parametrize("n_added", [30, 100])  # 100 > capacity 50: the buffer has wrapped
+def test_eta_recent_draws_exactly_the_newest_m(module, n_added):
+    buf = filled_buffer(module, 50, n_added)
+    idx = module.sample_indices(jax.random.PRNGKey(0), buf, 20, recent=True)
+    assert sorted(np.asarray(buf.data.reward[idx]).tolist()) == list(range(n_added - 20, n_added))
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_eta_random_draws_from_the_whole_filled_buffer_only(module):
+    buf = filled_buffer(module, 50, 30)
+    idx = np.asarray(module.sample_indices(jax.random.PRNGKey(0), buf, 5000))
+    assert set(idx.tolist()) == set(range(30))  # every filled slot, never an unfilled one
+    full = filled_buffer(module, 50, 100)
+    assert set(np.asarray(module.sample_indices(jax.random.PRNGKey(1), full, 5000)).tolist()) == set(range(50))
+
+
+# ---------------------------------------------------------------- terminal handling
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_q_target_bootstraps_through_truncation_but_not_termination(module):
+    actor, critic, x, *_ = setup(module, 5, n=4)
+    b = module.Transition(x, jnp.zeros((4, AD)), jnp.array([1.0, 2.0, 3.0, 4.0]), x[::-1], jnp.array([1.0, 0.0, 1.0, 0.0]))
+    y = module.q_target(critic, actor, b, 0.9)
+    boot = critic(x[::-1], actor(x[::-1]))
+    np.testing.assert_allclose(np.asarray(y), [1.0, 2.0 + 0.9 * float(boot[1]), 3.0, 4.0 + 0.9 * float(boot[3])],
+                               rtol=1e-5)
+
+
+def gae_reference(r, v, nv, term, done, gamma, lam):
+    adv, ret, a_next, g_next = [0.0] * len(r), [0.0] * len(r), 0.0, 0.0
+    for t in reversed(range(len(r))):
+        if done[t]:
+            a_next, g_next = 0.0, (0.0 if term[t] else nv[t])
+        a_next = r[t] + gamma * (0.0 if term[t] else nv[t]) - v[t] + gamma * lam * a_next
+        g_next = r[t] + gamma * g_next
+        adv[t], ret[t] = a_next, g_next
+    return np.array(adv), np.array(ret)
+
+
+@pytest.mark.parametrize("module", [ppgi, ppgi_cv, ppgi_her], ids=lambda m: m.__name__)
+def test_gae_matches_reference(module):
+    rng = np.random.default_rng(0)
+    r, v, nv = rng.normal(size=(12, 2)), rng.normal(size=(12, 2)), rng.normal(size=(12, 2))
+    term, done = np.zeros((12, 2)), np.zeros((12, 2))
+    term[4, 0] = done[4, 0] = 1  # a terminal: no bootstrap
+    done[7, 1] = 1  # a truncation: bootstrap with V(s_T)
+    done[-1] = 1
+    adv, ret = module.gae(*(jnp.asarray(z, jnp.float32) for z in (r, v, nv, term, done)), 0.99, 0.95)
+    for i in range(2):
+        ea, er = gae_reference(r[:, i], v[:, i], nv[:, i], term[:, i], done[:, i], 0.99, 0.95)
+        np.testing.assert_allclose(np.asarray(adv[:, i]), ea, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(ret[:, i]), er, rtol=1e-5, atol=1e-5)
+
+
+def test_advantages_cut_the_epoch_as_a_truncation():
+    """The epoch's last step is not an episode end, yet GAE must bootstrap there with V(s'), not with 0."""
+    _, _, value = ppgi.build_models(OD, AD, -0.5, jax.random.PRNGKey(0))
+    S, N = 6, 2
+    rng = np.random.default_rng(1)
+    f = lambda *s: rng.normal(size=(S, N, *s)).astype(np.float32)
+    z = np.zeros((S, N), np.float32)
+    term = z.copy()
+    term[2, 0] = 1
+    d = ppgi.Rollout(f(OD), f(AD), f(AD), f(), f(OD), term, term.copy())
+    _, ret = ppgi.advantages(value, d, 0.9, 0.95)
+    ret = np.asarray(ret).reshape(S, N)
+    last_v = np.asarray(value(jnp.asarray(d.next_obs[-1])))
+    np.testing.assert_allclose(ret[-1], d.reward[-1] + 0.9 * last_v, rtol=1e-5)
+    np.testing.assert_allclose(ret[2, 0], d.reward[2, 0], rtol=1e-6)  # the terminal step: no bootstrap
+
+
+def test_collect_never_stores_a_transition_across_a_reset():
+    # in-process envs: this test process already runs JAX, which must not be forked
+    envs = gym.vector.SyncVectorEnv([ppgi.make_env("InvertedPendulum-v5")] * 2,
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    obs = envs.reset(seed=0)[0].astype(np.float32)
+    actor, *_ = ppgi.build_models(4, 1, 0.5, jax.random.PRNGKey(0))  # a wide policy: episodes end within steps
+    finished = []
+    d, _ = ppgi.collect(envs, ppgi.make_policy(actor, np.random.default_rng(0)), obs, 200, np.zeros(2),
+                        np.zeros(2, np.int64), finished)
+    envs.close()
+    done = d.done.astype(bool)
+    assert done.sum() >= 4 and len(finished) == done.sum()
+    assert np.all(d.terminated[done] == 1)  # InvertedPendulum ends by termination here
+    cont = ~done[:-1]
+    np.testing.assert_array_equal(d.next_obs[:-1][cont], d.obs[1:][cont])  # within an episode: s' = next s
+    assert not np.any(np.all(d.next_obs[:-1][done[:-1]] == d.obs[1:][done[:-1]], -1))  # at an end: final obs
+    assert sum(n for _, n in finished) <= d.done.size
+    assert np.all(np.abs(d.action_exec) <= 3.0) and np.any(np.abs(d.action) > 3.0)  # executed actions clipped
+
+
+def test_zero_critic_needs_no_gradient_through_q():
+    """Sanity: at nu = 1 with a zero critic the policy gradient is zero (nothing but the Q term)."""
+    actor, _, x, a, lp, adv, xq = setup(ppgi, 6)
+    assert float(jnp.abs(grad(ppgi, actor, ZeroCritic(), x, a, lp, adv, xq, 1.0, 1.0)).max()) == 0.0
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_goal_env_is_refused_with_a_pointer_to_ppgi_her(module):
+    with pytest.raises(module.UsageError, match="ppgi_her.py"):
+        module.resolve_env_id("FetchReach-v4")
+    assert module.resolve_env_id("Hopper-v4") == "Hopper-v5"
+    assert gym.spec(module.resolve_env_id("Reacher-v5")).id == "Reacher-v5"
