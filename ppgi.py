@@ -523,9 +523,9 @@ def train(args: Args):
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
     csv_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
     csv_writer = None
-    bar = tqdm(total=num_epochs * args.steps_per_epoch, unit="step", disable=not sys.stderr.isatty(), dynamic_ncols=True)
     print(f"{args.env_id}: {num_epochs} epochs x {args.steps_per_epoch} steps, {args.num_envs} envs, nu={args.nu}, "
           f"run folder {run_dir}", file=sys.stderr)
+    bar = tqdm(total=num_epochs * args.steps_per_epoch, unit="step", disable=not sys.stderr.isatty(), dynamic_ncols=True)
     start, global_step, last_return = time.time(), 0, float("nan")
 
     for epoch in range(num_epochs):
@@ -586,7 +586,7 @@ def train(args: Args):
         csv_writer.writerow(row)
         csv_file.flush()
         bar.update(args.steps_per_epoch)
-        bar.set_postfix(SPS=int(sps), ret=f"{last_return:.1f}", nu=nu)
+        bar.set_postfix(dict(SPS=int(sps), ret=f"{last_return:.1f}", nu=nu))
         if bar.disable and (is_eval or epoch % 10 == 0):
             print(f"epoch {epoch} step {global_step}: charts/episodic_return={last_return:.1f} "
                   + (f"eval/episodic_return={ev['episodic_return']:.1f} " if ev else "") + f"SPS={int(sps)}",

@@ -288,12 +288,14 @@ def her_sample(buf: EpisodeBuffer, ep, t, rng, future_p, compute_reward) -> Tran
 
 
 def sample_batches(buf, rng, n_batches, batch_size, future_p, compute_reward, recent=False) -> Transition:
-    """n_batches HER minibatches stacked to [n_batches, batch_size, ...], one lax.scan input per phase."""
-    out = []
-    for _ in range(n_batches):
-        ep, t = buf.recent_indices(batch_size) if recent else buf.random_indices(rng, batch_size)
-        out.append(her_sample(buf, ep, t, rng, future_p, compute_reward))
-    return Transition(*(np.stack(x) for x in zip(*out)))
+    """n_batches fresh HER minibatches, drawn in one vectorised call and shaped [n_batches, batch_size, ...]
+    as one lax.scan input. eta = recent: the same newest transitions each time, relabelled afresh."""
+    if recent:
+        ep, t = (np.tile(i, n_batches) for i in buf.recent_indices(batch_size))
+    else:
+        ep, t = buf.random_indices(rng, n_batches * batch_size)
+    tr = her_sample(buf, ep, t, rng, future_p, compute_reward)
+    return Transition(*(x.reshape(n_batches, batch_size, *x.shape[1:]) for x in tr))
 
 
 # ---------------------------------------------------------------- GAE and returns (Alg. 2 line 12, Eq. 32)
@@ -612,9 +614,9 @@ def train(args: Args):
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
     csv_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
     csv_writer = None
-    bar = tqdm(total=num_cycles * steps_per_cycle, unit="step", disable=not sys.stderr.isatty(), dynamic_ncols=True)
     print(f"{args.env_id}: {num_cycles} cycles x {steps_per_cycle} steps, {args.num_envs} envs, nu={args.nu}, "
           f"run folder {run_dir}", file=sys.stderr)
+    bar = tqdm(total=num_cycles * steps_per_cycle, unit="step", disable=not sys.stderr.isatty(), dynamic_ncols=True)
     start, global_step, last_eval = time.time(), 0, {}
 
     for cycle in range(num_cycles):
@@ -681,8 +683,8 @@ def train(args: Args):
         csv_writer.writerow(row)
         csv_file.flush()
         bar.update(steps_per_cycle)
-        bar.set_postfix(SPS=int(sps), success=f"{row['charts/success_rate']:.2f}",
-                        eval=f"{last_eval.get('success_rate', float('nan')):.2f}", nu=nu)
+        bar.set_postfix(dict(SPS=int(sps), success=f"{row['charts/success_rate']:.2f}",
+                             eval=f"{last_eval.get('success_rate', float('nan')):.2f}", nu=nu))
         if not bar.disable:
             continue
         if is_eval:

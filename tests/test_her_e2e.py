@@ -43,6 +43,15 @@ def test_tiny_run_writes_outputs_and_the_saved_model_evaluates(run, tmp_path, en
     assert re.search(r"success_rate=\d\.\d{3}", e.stdout), e.stdout
 
 
+def test_options_run_together(run, tmp_path):
+    """Strong exploration (A.5), no HER (Fig. 8b), eta = recent and the clipped target on one tiny run."""
+    p = run("ppgi_her.py", "--env-id", "FetchPush-v4", "--strong-exploration", "--no-her", "--eta", "recent",
+            "--clip-target", "--her-k", "4", "--nu", "1.0", *TINY)
+    assert p.returncode == 0, p.stderr
+    cfg = json.load(open(os.path.join(only_run_dir(tmp_path), "config.json")))
+    assert cfg["strong_exploration"] and not cfg["her"] and cfg["eta"] == "recent" and cfg["batch_size"] == 32
+
+
 def test_no_kernel_retraces_after_the_first_cycle(run, tmp_path):
     """Three cycles (with an eval and an nu change) compile each update kernel exactly once."""
     p = run("ppgi_her.py", "--env-id", "FetchReach-v4", "--nu", "1.0", "--nu-end", "0.0", "--nu-hold-epochs", "0",

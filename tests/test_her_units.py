@@ -242,3 +242,15 @@ def test_nu_schedule_follows_section_6_3_5():
     got = [H.nu_at(e, args) for e in (0, 399, 400, 499, 500, 700, 800, 999)]
     np.testing.assert_allclose(got, [1.0, 1.0, 0.8, 0.8, 0.6, 0.2, 0.0, 0.0], atol=1e-12)
     assert H.nu_at(900, H.Args(nu=0.4)) == 0.4  # no nu_end: constant
+
+
+def test_sample_batches_shapes_and_eta(compute_reward):
+    buf = H.EpisodeBuffer(8, T, OD, GD, AD)
+    fill(buf, 8)
+    rng = np.random.default_rng(0)
+    b = H.sample_batches(buf, rng, 6, 4, 0.5, compute_reward)
+    assert b.obs.shape == (6, 4, OD) and b.goal.shape == (6, 4, GD) and b.reward.shape == (6, 4)
+    r = H.sample_batches(buf, rng, 6, 4, 0.5, compute_reward, recent=True)
+    assert np.all(r.obs == r.obs[:1])  # the newest 4 transitions in every batch ...
+    assert np.all(r.obs[:, :, 0] == 7) and sorted(r.obs[0, :, 1].tolist()) == [1, 2, 3, 4]  # (uid 7, steps 1-4)
+    assert not np.all(r.goal == r.goal[:1])  # ... relabelled afresh each time
