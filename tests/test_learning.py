@@ -1,8 +1,9 @@
 """Learning on real envs, with thresholds and budgets measured on this project's 2-core machines (README).
 
 FetchReach-v4, hindsight PPGI nu = 0.4, 10 episodes per cycle, seeds 1/2/3 first passed eval success 0.9 at
-54k / 84k / 68k steps: the budget is 120k. InvertedPendulum-v5 at nu = 0.2: ppgi.py seed 1 first reached
-an eval return of 1000 at 80k steps; ppgi_cv.py (the CV hurts, as in the thesis' Fig. 6) stays near 100.
+54k / 84k / 68k steps: the budget is 120k. InvertedPendulum-v5 at nu = 0.2, evaluated every 20k steps:
+ppgi.py seeds 1/2/3 first reached an eval return of 1000 at 80k / 100k / 80k steps; ppgi_cv.py (the CV hurts,
+as in the thesis' Fig. 6) first passed 50 at 60k / 60k / 40k and peaked at 108 / 241 / 95 within 120k.
 """
 import csv
 import glob
@@ -44,6 +45,6 @@ def test_ppgi_cv_learns_inverted_pendulum(tmp_path):
                                   "--total-timesteps", "120000", "--eval-every", "5"], tmp_path, timeout=1800)
     assert p.returncode == 0, p.stderr
     rows = progress(tmp_path)
-    # a random policy balances for about 5-10 steps; measured: eval returns of 60-110 from 60k steps on
+    # a random policy balances for about 5-10 steps
     assert first_step_reaching(rows, "eval/episodic_return", 50) is not None, \
         [r["eval/episodic_return"] for r in rows if r["eval/episodic_return"]]
