@@ -360,11 +360,6 @@ def control_variate(critic, actor, obs, action, key, n_samples):
     return jax.lax.stop_gradient(critic(obs, action) - q_bar(critic, actor, obs, key, n_samples))
 
 
-@eqx.filter_jit
-def act_mean(actor, obs):
-    return actor(obs)
-
-
 def nu_at(epoch, args) -> float:
     """Sec. 6.3.5 annealing: hold nu for nu_hold_epochs, then move it by nu_step every nu_step_every epochs."""
     if args.nu_end is None or epoch < args.nu_hold_epochs:
@@ -410,12 +405,25 @@ def collect(envs, policy, obs, S, ep_ret, ep_len, finished):
     return d, obs
 
 
+def host_mean(actor):
+    """The mean network's forward in numpy, for acting on the host. One call per vector step costs about
+    20 us here against 150-300 us for a jitted call (measured on 2 cores), and the rollout bounds the wall clock."""
+    layers = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in actor.mean.layers]
+
+    def mean(x):
+        for i, (w, b) in enumerate(layers):
+            x = x @ w.T + b
+            x = np.tanh(x) if i < len(layers) - 1 else x  # the Actor's tanh hidden layers, linear output
+        return x
+    return mean
+
+
 def make_policy(actor, rng, deterministic=False):
-    """Behaviour policy on the host: one jitted mean call per vector step, the noise from numpy's rng."""
-    std = np.exp(np.asarray(actor.log_std))
+    """Behaviour policy on the host: one mean forward per vector step for all envs, the noise from numpy."""
+    mean, std = host_mean(actor), np.exp(np.asarray(actor.log_std))
 
     def policy(obs):
-        mu = np.asarray(act_mean(actor, obs))
+        mu = mean(obs)
         return mu if deterministic else mu + std * rng.standard_normal(mu.shape).astype(np.float32)
     return policy
 

@@ -225,7 +225,8 @@ def norm_params(obs_stats: RunningStats, goal_stats: RunningStats) -> Norm:
 
 
 def normalize(x, mean, std):
-    return jnp.clip((jnp.clip(x, -CLIP_RAW, CLIP_RAW) - mean) / std, -CLIP_NORM, CLIP_NORM)
+    """Clip raw values to +-200, standardise, clip to +-5. Array methods: works on numpy and jax arrays."""
+    return ((x.clip(-CLIP_RAW, CLIP_RAW) - mean) / std).clip(-CLIP_NORM, CLIP_NORM)
 
 
 def net_input(norm: Norm, obs, goal):
@@ -420,11 +421,6 @@ def advantages(value, norm, obs, goal, rewards, gamma, lam):
     return (adv - adv.mean()) / (adv.std() + 1e-8), ret, v[:, :-1].T
 
 
-@eqx.filter_jit
-def act_mean(actor, norm, obs, goal):
-    return actor(net_input(norm, obs, goal))
-
-
 def nu_at(epoch, args) -> float:
     """Sec. 6.3.5 annealing: hold nu for nu_hold_epochs, then move it by nu_step every nu_step_every epochs."""
     if args.nu_end is None or epoch < args.nu_hold_epochs:
@@ -473,12 +469,25 @@ def run_episodes(envs, policy, n_episodes, T) -> Episodes:
     return Episodes(*(x[:n_episodes] for x in out))
 
 
+def host_mean(actor):
+    """The mean network's forward in numpy, for acting on the host. One call per vector step costs about
+    20 us here against 150-300 us for a jitted call (measured on 2 cores), and the rollout bounds the wall clock."""
+    layers = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in actor.mean.layers]
+
+    def mean(x):
+        for i, (w, b) in enumerate(layers):
+            x = x @ w.T + b
+            x = np.tanh(x) if i < len(layers) - 1 else x  # the Actor's tanh hidden layers, linear output
+        return x
+    return mean
+
+
 def make_policy(actor, norm, rng, act_space, strong_exploration=False, deterministic=False):
-    """Behaviour policy on the host: one jitted mean call per vector step, the noise from numpy's rng."""
-    std = np.exp(np.asarray(actor.log_std))
+    """Behaviour policy on the host: one mean forward per vector step for all envs, the noise from numpy."""
+    mean, std, n = host_mean(actor), np.exp(np.asarray(actor.log_std)), Norm(*map(np.asarray, norm))
 
     def policy(obs, goal):
-        mu = np.asarray(act_mean(actor, norm, obs, goal))
+        mu = mean(np.concatenate([normalize(obs, n.obs_mean, n.obs_std), normalize(goal, n.goal_mean, n.goal_std)], -1))
         if deterministic:
             return mu
         if not strong_exploration:

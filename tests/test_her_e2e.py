@@ -61,7 +61,7 @@ def test_no_kernel_retraces_after_the_first_cycle(run, tmp_path):
     rows = list(csv.DictReader(open(os.path.join(only_run_dir(tmp_path), "progress.csv"))))
     assert [float(r["charts/nu"]) for r in rows] == pytest.approx([0.8, 0.6, 0.4])
     compiled = re.findall(r"Finished XLA compilation of jit\((\w+)\)", p.stderr)
-    for kernel in ("critic_phase", "policy_phase", "value_phase", "advantages", "act_mean"):
+    for kernel in ("critic_phase", "policy_phase", "value_phase", "advantages"):
         assert compiled.count(kernel) == 1, (kernel, compiled.count(kernel))
 
 

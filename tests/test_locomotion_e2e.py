@@ -59,7 +59,6 @@ def test_no_kernel_retraces_after_the_first_epoch(run, tmp_path, script):
     kernels = ["critic_phase", "policy_phase", "value_phase", "advantages", "buffer_add"]
     for kernel in kernels + (["control_variate"] if script == "ppgi_cv.py" else []):
         assert compiled.count(kernel) == 1, (kernel, compiled.count(kernel))
-    assert compiled.count("act_mean") == 2  # one for the [num_envs] rollout batch, one for the [1] eval batch
 
 
 @pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py"])

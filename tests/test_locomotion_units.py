@@ -239,3 +239,21 @@ def test_goal_env_is_refused_with_a_pointer_to_ppgi_her(module):
         module.resolve_env_id("FetchReach-v4")
     assert module.resolve_env_id("Hopper-v4") == "Hopper-v5"
     assert gym.spec(module.resolve_env_id("Reacher-v5")).id == "Reacher-v5"
+
+
+@pytest.mark.parametrize("module", [ppgi, ppgi_cv, ppgi_her], ids=lambda m: m.__name__)
+def test_host_policy_mean_equals_the_network(module):
+    actor = module.Actor(OD, AD, 0.5, jax.random.PRNGKey(7))
+    x = np.random.default_rng(0).normal(size=(3, OD)).astype(np.float32) * 3
+    np.testing.assert_allclose(module.host_mean(actor)(x), np.asarray(actor(x)), rtol=1e-5, atol=1e-6)
+
+
+def test_her_host_policy_normalises_like_the_kernels():
+    rng = np.random.default_rng(1)
+    actor = ppgi_her.Actor(OD + 3, AD, 0.4, jax.random.PRNGKey(0))
+    s_o = ppgi_her.stats_update(ppgi_her.stats_init(OD), rng.normal(2, 3, (50, OD)))
+    s_g = ppgi_her.stats_update(ppgi_her.stats_init(3), rng.normal(-1, 0.001, (50, 3)))
+    norm = ppgi_her.norm_params(s_o, s_g)
+    obs, goal = rng.normal(0, 50, (4, OD)).astype(np.float32), rng.normal(0, 1, (4, 3)).astype(np.float32)
+    policy = ppgi_her.make_policy(actor, norm, None, None, deterministic=True)
+    np.testing.assert_allclose(policy(obs, goal), np.asarray(actor(ppgi_her.net_input(norm, obs, goal))), rtol=1e-5, atol=1e-5)
