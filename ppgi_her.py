@@ -471,7 +471,7 @@ def run_episodes(envs, policy, n_episodes, T) -> Episodes:
 
 def host_mean(actor):
     """The mean network's forward in numpy, for acting on the host. One call per vector step costs about
-    20 us here against 150-300 us for a jitted call (measured on 2 cores), and the rollout bounds the wall clock."""
+    20 us against 150-300 us for a jitted call (measured on 2 cores); the envs wait for it at every step."""
     layers = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in actor.mean.layers]
 
     def mean(x):

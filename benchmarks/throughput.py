@@ -6,6 +6,7 @@ apart); (c) their ratio; (d) seconds per update round split into rollout / criti
 
     python benchmarks/throughput.py                       # FetchPush-v4 and HalfCheetah-v5, defaults
     python benchmarks/throughput.py --rounds 6 --envs FetchReach-v4
+    python benchmarks/throughput.py --scaling 1 2 4 8      # training steps/s against --num-envs
 """
 import argparse
 import csv
@@ -49,7 +50,8 @@ def training(env_id, rounds, extra):
     """Run the script for `rounds` update rounds; per-round times come from its progress.csv."""
     fetch = env_id.startswith("Fetch")
     script = "ppgi_her.py" if fetch else "ppgi.py"
-    per_round = 2500 if fetch else 4000
+    per_round = (50 * int(extra[extra.index("--episodes-per-cycle") + 1]) if "--episodes-per-cycle" in extra
+                 else 2500) if fetch else 4000
     with tempfile.TemporaryDirectory() as d:
         cmd = [sys.executable, os.path.join(ROOT, script), "--env-id", env_id,
                "--total-timesteps", str(rounds * per_round), *extra]
@@ -75,7 +77,21 @@ def main():
     ap.add_argument("--rounds", type=int, default=5, help="update rounds per training measurement (>= 3)")
     ap.add_argument("--raw-steps", type=int, default=10000)
     ap.add_argument("--num-envs", type=int, default=2)
+    ap.add_argument("--scaling", type=int, nargs="*", help="instead: rates against these --num-envs values")
     a = ap.parse_args()
+    if a.scaling:
+        # 40 episodes per cycle, divisible by 1, 2, 4 and 8 (the default 50 is not)
+        print(f"machine: {os.cpu_count()} cores; {a.rounds} rounds per training run; Fetch: --episodes-per-cycle 40\n")
+        print("| env | num_envs | raw env steps/s | training steps/s | ratio | s/round | rollout s | updates s |")
+        print("|---|---|---|---|---|---|---|---|")
+        for env_id in a.envs:
+            for n in a.scaling:
+                extra = ["--num-envs", str(n)] + (["--episodes-per-cycle", "40"] if env_id.startswith("Fetch") else [])
+                raw = raw_rate(env_id, n, a.raw_steps)
+                tr = training(env_id, a.rounds, extra)
+                print(f"| {env_id} | {n} | {raw:.0f} | {tr['sps']:.0f} | {tr['sps'] / raw:.2f} | {tr['round']:.2f} | "
+                      f"{tr['rollout']:.2f} | {tr['critic'] + tr['policy'] + tr['value']:.2f} |", flush=True)
+        return
     print(f"machine: {os.cpu_count()} cores; num_envs={a.num_envs}; {a.rounds} rounds per training run\n")
     print("| env | script | raw env steps/s | training steps/s | ratio | s/round | rollout | critic | policy | V | rest | first round (compile) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
