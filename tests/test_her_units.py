@@ -204,36 +204,35 @@ def test_q_term_does_not_move_log_std():
     assert float(jnp.abs(flat(g.mean)).max()) > 0
 
 
-def test_policy_phase_climbs_q_and_leaves_the_critic_alone():
-    actor, critic, _, x, a, lp, adv, xq = setup_loss(3)
+def run_policy_phase(seed, iters, lr, nu):
+    """One policy phase on random data; returns (actor, critic, norm, q_obs, q_goal, x, a, new actor, stats)."""
+    actor, critic, _, x, a, lp, adv, xq = setup_loss(seed)
     norm = H.norm_params(H.stats_init(OD), H.stats_init(GD))
     obs, goal = np.asarray(x[:, :OD]), np.asarray(x[:, OD:])
     data = H.OnPolicyBatch(obs, goal, np.asarray(a), np.asarray(adv))
-    q_obs, q_goal = np.repeat(obs[None, :32], 10, 0), np.repeat(goal[None, :32], 10, 0)
-    opt = H.optax.adam(3e-3)
-    q_before = critic(x, a)
-    leaves_before = [np.array(leaf) for leaf in jax.tree.leaves(H.eqx.filter(critic, H.eqx.is_array))]
+    q_obs, q_goal = np.repeat(obs[None, :32], iters, 0), np.repeat(goal[None, :32], iters, 0)
+    opt = H.optax.adam(lr)
     new_actor, _, stats = H.policy_phase(actor, opt.init(H.eqx.filter(actor, H.eqx.is_array)), critic, norm, data,
-                                         q_obs, q_goal, jnp.float32(1.0), jnp.float32(1.0), 0.2, 0.01, opt)
+                                         q_obs, q_goal, jnp.float32(nu), jnp.float32(nu), 0.2, 0.01, opt)
+    return actor, critic, norm, q_obs, q_goal, x, a, new_actor, stats
+
+
+def test_policy_phase_climbs_q_and_leaves_the_critic_alone():
+    critic_before = setup_loss(3)[1]
+    leaves_before = [np.array(leaf) for leaf in jax.tree.leaves(H.eqx.filter(critic_before, H.eqx.is_array))]
+    actor, critic, norm, q_obs, q_goal, x, a, new_actor, stats = run_policy_phase(3, 10, 3e-3, 1.0)
     xq0 = H.net_input(norm, q_obs[0], q_goal[0])
     assert float(critic(xq0, new_actor(xq0)).mean()) > float(critic(xq0, actor(xq0)).mean())  # ascends Q
     assert int(stats["pi_iters"]) == 10  # nu = 1: no KL early stop
-    np.testing.assert_array_equal(np.asarray(critic(x, a)), np.asarray(q_before))
-    for b, l2 in zip(leaves_before, jax.tree.leaves(H.eqx.filter(critic, H.eqx.is_array))):
-        np.testing.assert_array_equal(b, np.asarray(l2))
-    assert np.array_equal(np.asarray(new_actor.log_std), np.asarray(actor.log_std))  # adv-free Q term only
+    for before, after in zip(leaves_before, jax.tree.leaves(H.eqx.filter(critic, H.eqx.is_array))):
+        np.testing.assert_array_equal(before, np.asarray(after))  # Q_w is frozen in the policy step
+    np.testing.assert_array_equal(np.asarray(critic(x, a)), np.asarray(critic_before(x, a)))
+    assert np.array_equal(np.asarray(new_actor.log_std), np.asarray(actor.log_std))  # nu = 1: Q term only
 
 
 def test_kl_early_stop_when_nu_below_one():
-    actor, critic, _, x, a, lp, adv, xq = setup_loss(4)
-    norm = H.norm_params(H.stats_init(OD), H.stats_init(GD))
-    obs, goal = np.asarray(x[:, :OD]), np.asarray(x[:, OD:])
-    data = H.OnPolicyBatch(obs, goal, np.asarray(a), np.asarray(adv))
-    q_obs, q_goal = np.repeat(obs[None, :32], 40, 0), np.repeat(goal[None, :32], 40, 0)
-    opt = H.optax.adam(3e-2)  # big steps: the KL passes 1.5 x 0.01 within a few iterations
-    state = opt.init(H.eqx.filter(actor, H.eqx.is_array))
-    _, _, st = H.policy_phase(actor, state, critic, norm, data, q_obs, q_goal, jnp.float32(0.5), jnp.float32(0.5),
-                              0.2, 0.01, opt)
+    # big steps (lr 3e-2): the KL passes 1.5 x 0.01 within a few of the 40 iterations
+    *_, st = run_policy_phase(4, 40, 3e-2, 0.5)
     assert 0 < int(st["pi_iters"]) < 40 and float(st["approx_kl"]) <= 0.015
 
 

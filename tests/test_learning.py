@@ -9,6 +9,8 @@ import csv
 import glob
 import os
 
+import pytest
+
 from conftest import run_script
 
 
@@ -31,20 +33,12 @@ def test_hindsight_ppgi_solves_fetch_reach(tmp_path):
     assert step <= 120000
 
 
-def test_ppgi_balances_inverted_pendulum(tmp_path):
-    p = run_script("ppgi.py", ["--env-id", "InvertedPendulum-v5", "--nu", "0.2", "--seed", "1",
-                               "--total-timesteps", "120000", "--eval-every", "5"], tmp_path, timeout=1800)
+@pytest.mark.parametrize("script,threshold", [("ppgi.py", 900), ("ppgi_cv.py", 50)])
+def test_ppgi_learns_inverted_pendulum(tmp_path, script, threshold):
+    """ppgi.py balances the pendulum (1000 is the maximum); ppgi_cv.py beats a random policy (5-10) clearly."""
+    p = run_script(script, ["--env-id", "InvertedPendulum-v5", "--nu", "0.2", "--seed", "1",
+                            "--total-timesteps", "120000", "--eval-every", "5"], tmp_path, timeout=1800)
     assert p.returncode == 0, p.stderr
     rows = progress(tmp_path)
-    assert first_step_reaching(rows, "eval/episodic_return", 900) is not None, \
-        [r["eval/episodic_return"] for r in rows if r["eval/episodic_return"]]
-
-
-def test_ppgi_cv_learns_inverted_pendulum(tmp_path):
-    p = run_script("ppgi_cv.py", ["--env-id", "InvertedPendulum-v5", "--nu", "0.2", "--seed", "1",
-                                  "--total-timesteps", "120000", "--eval-every", "5"], tmp_path, timeout=1800)
-    assert p.returncode == 0, p.stderr
-    rows = progress(tmp_path)
-    # a random policy balances for about 5-10 steps
-    assert first_step_reaching(rows, "eval/episodic_return", 50) is not None, \
+    assert first_step_reaching(rows, "eval/episodic_return", threshold) is not None, \
         [r["eval/episodic_return"] for r in rows if r["eval/episodic_return"]]
