@@ -310,7 +310,7 @@ def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key
     (params, opt_state, _), (loss, aux, active) = jax.lax.scan(step, init, jax.random.split(key, iters))
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()} | dict(
-        approx_kl=aux["approx_kl"][jnp.maximum(n - 1, 0)], policy_loss=loss[0], pi_iters=n)  # KL where it stopped
+        approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)  # the KL that stopped it
     return eqx.combine(params, static), opt_state, stats
 
 
@@ -476,6 +476,10 @@ def evaluate_saved(args: Args):
     cfg_path = os.path.join(os.path.dirname(os.path.abspath(path)), "config.json")
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
+    for name in ("n_eval_episodes", "num_envs"):
+        v = getattr(args, name)
+        if v is not None and v <= 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v}")
     try:
         with open(cfg_path) as f:
             cfg = json.load(f)

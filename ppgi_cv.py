@@ -98,7 +98,7 @@ class Args:
     eval_every: int = 10
     """epochs between two evaluations (0: only at the end)"""
     cv_samples: int = 1
-    """antithetic pairs of draws e ~ N(0, I) that estimate the expectation of Eq. 37 (Qbar)"""
+    """draws e ~ N(0, I) for the expectation of Eq. 37 (Qbar), each an antithetic pair (e, -e): 2 critic calls"""
 
 
 SCRIPT = "ppgi_cv.py"  # the name in messages and in the saved config
@@ -313,7 +313,7 @@ def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key
     (params, opt_state, _), (loss, aux, active) = jax.lax.scan(step, init, jax.random.split(key, iters))
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()} | dict(
-        approx_kl=aux["approx_kl"][jnp.maximum(n - 1, 0)], policy_loss=loss[0], pi_iters=n)  # KL where it stopped
+        approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)  # the KL that stopped it
     return eqx.combine(params, static), opt_state, stats
 
 
@@ -496,6 +496,10 @@ def evaluate_saved(args: Args):
     cfg_path = os.path.join(os.path.dirname(os.path.abspath(path)), "config.json")
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
+    for name in ("n_eval_episodes", "num_envs"):
+        v = getattr(args, name)
+        if v is not None and v <= 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v}")
     try:
         with open(cfg_path) as f:
             cfg = json.load(f)
@@ -578,7 +582,8 @@ def train(args: Args):
         t0 = time.time()
         adv, ret = advantages(value, d, args.gamma, args.gae_lambda)
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
-        # SPEC 3.5-6: A_hat is normalised over the batch, then the critic's A_w (in reward units) is subtracted.
+        # Alg. 2 lines 12-16 in SPEC's order: A_hat is normalised over D, then A_w (reward units) is subtracted.
+        # The two are in different units, so Eq. 35's cancellation against the b = 1 Q term is only approximate.
         a_w = control_variate(critic, actor, flat(d.obs), flat(d.action), kc, args.cv_samples)
         data = OnPolicyBatch(flat(d.obs), flat(d.action), adv - a_w)  # Alg. 2 line 16: l = A_hat - A_w, b = 1
         actor, pi_state, pstats = policy_phase(actor, pi_state, critic, data, buf, kp, nu_j, jnp.float32(1.0),

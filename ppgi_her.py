@@ -121,11 +121,11 @@ def _register_robotics():
 
 
 def resolve_env_id(env_id: str) -> str:
-    """Map Fetch -v2/-v3 to -v4 (same task; gymnasium-robotics 1.4 registers only -v1 and -v4)."""
+    """Map Fetch -v1/-v2/-v3 to -v4 (the same task; gymnasium-robotics 1.4 builds only -v4, -v1 needs mujoco-py)."""
     m = re.fullmatch(r"(Fetch\w+?)(Dense)?-v(\d+)", env_id)
-    if m and m.group(3) in ("2", "3"):
+    if m and m.group(3) in ("1", "2", "3"):
         new = f"{m.group(1)}{m.group(2) or ''}-v4"
-        print(f"notice: {env_id} runs as {new} (gymnasium-robotics 1.4 has only -v4)", file=sys.stderr)
+        print(f"notice: {env_id} runs as {new} (the same task; gymnasium-robotics 1.4 builds only -v4)", file=sys.stderr)
         env_id = new
     _register_robotics()
     try:
@@ -135,6 +135,10 @@ def resolve_env_id(env_id: str) -> str:
     if not any(env_id.startswith(t) for t in FETCH_TASKS):
         raise UsageError(f"{env_id} is not a Fetch goal task; ppgi_her.py needs one of {', '.join(FETCH_TASKS)} "
                          "(use ppgi.py for flat-observation tasks)")
+    try:
+        gym.make(env_id).close()
+    except Exception as e:  # e.g. the bare AssertionError of every Fetch env under mujoco >= 3.12
+        raise UsageError(f"cannot build {env_id}: {type(e).__name__} {e} (Fetch needs mujoco < 3.12)".strip()) from None
     return spec.id
 
 
@@ -335,7 +339,8 @@ def critic_phase(critic, critic_target, opt_state, actor, norm, batches: Transit
         # Alg. 2 line 10 as written: the CURRENT policy mean mu_theta_k(s'), no target actor. Fetch never
         # terminates (episodes only truncate), so the target always bootstraps.
         y = b.reward + gamma * critic_target(x_next, actor(x_next))
-        y = jnp.where(clip_target, jnp.clip(y, -1.0 / (1.0 - gamma), 0.0), y)
+        if clip_target:  # a static flag: returns lie in [-1/(1-gamma), 0] for rewards in {-1, 0}
+            y = jnp.clip(y, -1.0 / (1.0 - gamma), 0.0)
         loss, grads = eqx.filter_value_and_grad(q_loss)(eqx.combine(params, static), x, b.action,
                                                         jax.lax.stop_gradient(y))
         updates, opt_state = opt.update(grads, opt_state, params)
@@ -389,7 +394,7 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     (params, opt_state, _), (loss, aux, active) = jax.lax.scan(step, (params, opt_state, jnp.array(False)), (q_obs, q_goal))
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()} | dict(
-        approx_kl=aux["approx_kl"][jnp.maximum(n - 1, 0)], policy_loss=loss[0], pi_iters=n)  # KL where it stopped
+        approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)  # the KL that stopped it
     return eqx.combine(params, static), opt_state, stats
 
 
@@ -522,6 +527,7 @@ def resolve_args(args: Args) -> Args:
     for name in ("nu", "nu_end", "gamma", "gae_lambda", "polyak"):
         v = getattr(args, name)
         check(v is None or 0.0 <= v <= 1.0, f"--{name.replace('_', '-')} must be in [0, 1], got {v}")
+    check(not (args.clip_target and args.gamma >= 1), "--clip-target needs --gamma below 1")
     env_id = resolve_env_id(args.env_id)
     reach = env_id.startswith("FetchReach")
     E, T = args.episodes_per_cycle, gym.spec(env_id).max_episode_steps
@@ -564,6 +570,10 @@ def evaluate_saved(args: Args):
     cfg_path = os.path.join(os.path.dirname(os.path.abspath(path)), "config.json")
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
+    for name in ("n_eval_episodes", "num_envs"):
+        v = getattr(args, name)
+        if v is not None and v <= 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v}")
     try:
         with open(cfg_path) as f:
             cfg = json.load(f)

@@ -21,7 +21,7 @@ def only_run_dir(cwd):
 
 
 @pytest.mark.parametrize("env_id,runs_as", [("FetchReach-v4", "FetchReach-v4"), ("FetchPush-v2", "FetchPush-v4"),
-                                            ("FetchPickAndPlace-v3", "FetchPickAndPlace-v4"),
+                                            ("FetchPickAndPlace-v1", "FetchPickAndPlace-v4"),
                                             ("FetchSlide-v4", "FetchSlide-v4")])
 def test_tiny_run_writes_outputs_and_the_saved_model_evaluates(run, tmp_path, env_id, runs_as):
     p = run("ppgi_her.py", "--env-id", env_id, "--save-model", *TINY)
@@ -94,6 +94,7 @@ BAD_INPUTS = [
     (["--eta", "oldest"], "--eta"),
     (["--no-such-flag"], "Unrecognized options"),
     (["--eval-model", "missing/model.eqx"], "no saved model at missing/model.eqx"),
+    (["--gamma", "1", "--clip-target"], "--clip-target needs --gamma below 1"),
 ]
 
 
