@@ -4,7 +4,7 @@ For each env: (a) the raw rate of the scripts' own vector-env configuration step
 no learning; (b) the script's steady-state training rate (first update round, which compiles, reported
 apart); (c) their ratio; (d) seconds per update round split into rollout / critic / policy / V / rest.
 
-    python benchmarks/throughput.py                       # FetchPush-v4 and HalfCheetah-v5, defaults
+    python benchmarks/throughput.py                       # FetchPush-v4 (ppgi_her.py), HalfCheetah-v5 (ppgi.py, ppgi_cv.py)
     python benchmarks/throughput.py --rounds 6 --envs FetchReach-v4
     python benchmarks/throughput.py --scaling 1 2 4 8      # training steps/s against --num-envs
 """
@@ -46,10 +46,10 @@ def raw_rate(env_id, num_envs, steps):
     return rate
 
 
-def training(env_id, rounds, extra):
+def training(env_id, rounds, extra, script=None):
     """Run the script for `rounds` update rounds; per-round times come from its progress.csv."""
     fetch = env_id.startswith("Fetch")
-    script = "ppgi_her.py" if fetch else "ppgi.py"
+    script = script or ("ppgi_her.py" if fetch else "ppgi.py")
     per_round = (50 * int(extra[extra.index("--episodes-per-cycle") + 1]) if "--episodes-per-cycle" in extra
                  else 2500) if fetch else 4000
     with tempfile.TemporaryDirectory() as d:
@@ -95,9 +95,10 @@ def main():
     print(f"machine: {os.cpu_count()} cores; num_envs={a.num_envs}; {a.rounds} rounds per training run\n")
     print("| env | script | raw env steps/s | training steps/s | ratio | s/round | rollout | critic | policy | V | rest | first round (compile) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for env_id in a.envs:
+    for env_id, script in [(e, s) for e in a.envs for s in
+                           (["ppgi_her.py"] if e.startswith("Fetch") else ["ppgi.py", "ppgi_cv.py"])]:
         raw = raw_rate(env_id, a.num_envs, a.raw_steps)
-        tr = training(env_id, a.rounds, ["--num-envs", str(a.num_envs)])
+        tr = training(env_id, a.rounds, ["--num-envs", str(a.num_envs)], script)
         print(f"| {env_id} | {tr['script']} | {raw:.0f} | {tr['sps']:.0f} | {tr['sps'] / raw:.2f} | {tr['round']:.2f} | "
               f"{tr['rollout']:.2f} | {tr['critic']:.2f} | {tr['policy']:.2f} | {tr['value']:.2f} | {tr['rest']:.2f} | "
               f"{tr['first_round']:.1f} s ({tr['compile']:.1f} s) |", flush=True)
