@@ -425,17 +425,22 @@ def evaluate(env, actor, n_episodes):
 
 
 # ---------------------------------------------------------------- set-up, checks, saving
+def check_positive(args, names):
+    """One line for the first of `names` that is set (not None) and not positive."""
+    for name in names:
+        v = getattr(args, name)
+        if v is not None and not v > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v}")
+
+
 def resolve_args(args: Args) -> Args:
     """Validate the input and fill the defaults that depend on the machine."""
     def check(ok, msg):
         if not ok:
             raise UsageError(msg)
-    for name in ("total_timesteps", "steps_per_epoch", "buffer_size", "critic_iters", "batch_size",
-                 "policy_batch_size", "pi_iters", "v_iters", "n_eval_episodes", "nu_step_every", "num_envs"):
-        v = getattr(args, name)
-        check(v is None or v > 0, f"--{name.replace('_', '-')} must be positive, got {v}")
-    for name in ("critic_lr", "policy_lr", "vf_lr", "clip_coef", "target_kl", "nu_step"):
-        check(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    check_positive(args, ("total_timesteps", "steps_per_epoch", "buffer_size", "critic_iters", "batch_size",
+                          "policy_batch_size", "pi_iters", "v_iters", "n_eval_episodes", "nu_step_every",
+                          "num_envs", "critic_lr", "policy_lr", "vf_lr", "clip_coef", "target_kl", "nu_step"))
     check(args.eval_every >= 0, f"--eval-every must be >= 0, got {args.eval_every}")
     for name in ("nu", "nu_end", "gamma", "gae_lambda", "polyak"):
         v = getattr(args, name)
@@ -476,10 +481,7 @@ def evaluate_saved(args: Args):
     cfg_path = os.path.join(os.path.dirname(os.path.abspath(path)), "config.json")
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
-    for name in ("n_eval_episodes", "num_envs"):
-        v = getattr(args, name)
-        if v is not None and v <= 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v}")
+    check_positive(args, ("n_eval_episodes", "num_envs"))
     try:
         with open(cfg_path) as f:
             cfg = json.load(f)

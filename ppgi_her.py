@@ -512,17 +512,23 @@ def evaluate(envs, actor, norm, n_episodes, T):
 
 
 # ---------------------------------------------------------------- set-up, checks, saving
+def check_positive(args, names):
+    """One line for the first of `names` that is set (not None) and not positive."""
+    for name in names:
+        v = getattr(args, name)
+        if v is not None and not v > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v}")
+
+
 def resolve_args(args: Args) -> Args:
     """Validate the input and fill the per-task defaults of SPEC section 4."""
     def check(ok, msg):
         if not ok:
             raise UsageError(msg)
-    for name in ("total_timesteps", "episodes_per_cycle", "buffer_size", "critic_iters", "pi_iters", "v_iters",
-                 "n_eval_episodes", "nu_step_every", "cycles_per_epoch", "batch_size", "num_envs"):
-        v = getattr(args, name)
-        check(v is None or v > 0, f"--{name.replace('_', '-')} must be positive, got {v}")
-    for name in ("critic_lr", "policy_lr", "vf_lr", "policy_std", "clip_coef", "target_kl", "nu_step"):
-        check(getattr(args, name) > 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    check_positive(args, ("total_timesteps", "episodes_per_cycle", "buffer_size", "critic_iters", "pi_iters",
+                          "v_iters", "n_eval_episodes", "nu_step_every", "cycles_per_epoch", "batch_size",
+                          "num_envs", "critic_lr", "policy_lr", "vf_lr", "policy_std", "clip_coef", "target_kl",
+                          "nu_step"))
     check(args.her_k >= 0, f"--her-k must be >= 0, got {args.her_k}")
     for name in ("nu", "nu_end", "gamma", "gae_lambda", "polyak"):
         v = getattr(args, name)
@@ -570,10 +576,7 @@ def evaluate_saved(args: Args):
     cfg_path = os.path.join(os.path.dirname(os.path.abspath(path)), "config.json")
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
-    for name in ("n_eval_episodes", "num_envs"):
-        v = getattr(args, name)
-        if v is not None and v <= 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v}")
+    check_positive(args, ("n_eval_episodes", "num_envs"))
     try:
         with open(cfg_path) as f:
             cfg = json.load(f)
