@@ -1,5 +1,6 @@
 """Shared test helpers: the scripts live at the repository root and are imported as modules."""
 import os
+import shutil
 import subprocess
 import sys
 
@@ -19,3 +20,21 @@ def run_script(script, args, cwd, timeout=600, env=None):
 @pytest.fixture
 def run(tmp_path):
     return lambda script, *args, **kw: run_script(script, list(args), kw.pop("cwd", tmp_path), **kw)
+
+
+def assert_runs_copied_alone(script, args, tmp_path):
+    """The script copied alone into an empty folder runs there and writes its run folder."""
+    lone = tmp_path / "elsewhere"
+    lone.mkdir()
+    shutil.copy(os.path.join(ROOT, script), lone)
+    p = run_script(str(lone / script), args, lone)
+    assert p.returncode == 0, p.stderr
+    assert os.listdir(lone / "runs")
+
+
+def assert_one_line_error(p, script, message, tmp_path):
+    """Bad input: a non-zero exit, one stderr line naming the script and the problem, nothing written."""
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode != 0
+    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") and message in lines[0], p.stderr
+    assert not os.path.exists(tmp_path / "runs")

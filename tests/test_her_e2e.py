@@ -4,11 +4,10 @@ import glob
 import json
 import os
 import re
-import shutil
 
 import pytest
 
-from conftest import ROOT
+from conftest import assert_one_line_error, assert_runs_copied_alone
 
 TINY = ["--total-timesteps", "300", "--episodes-per-cycle", "2", "--num-envs", "2", "--cycles-per-epoch", "2",
         "--critic-iters", "3", "--pi-iters", "3", "--v-iters", "3", "--batch-size", "32", "--n-eval-episodes", "2"]
@@ -66,12 +65,7 @@ def test_no_kernel_retraces_after_the_first_cycle(run, tmp_path):
 
 
 def test_script_copied_alone_into_an_empty_folder_runs(run, tmp_path):
-    lone = tmp_path / "elsewhere"
-    lone.mkdir()
-    shutil.copy(os.path.join(ROOT, "ppgi_her.py"), lone)
-    p = run(str(lone / "ppgi_her.py"), "--env-id", "FetchReach-v4", *TINY, cwd=lone)
-    assert p.returncode == 0, p.stderr
-    assert os.listdir(lone / "runs")
+    assert_runs_copied_alone("ppgi_her.py", ["--env-id", "FetchReach-v4", *TINY], tmp_path)
 
 
 BAD_INPUTS = [
@@ -101,10 +95,7 @@ BAD_INPUTS = [
 @pytest.mark.parametrize("args,message", BAD_INPUTS, ids=[" ".join(a) for a, _ in BAD_INPUTS])
 def test_bad_input_gets_one_clear_line(run, tmp_path, args, message):
     p = run("ppgi_her.py", *args, timeout=120)
-    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
-    assert p.returncode != 0
-    assert len(lines) == 1 and lines[0].startswith("ppgi_her.py: error: ") and message in lines[0], p.stderr
-    assert not os.path.exists(tmp_path / "runs")  # nothing written
+    assert_one_line_error(p, "ppgi_her.py", message, tmp_path)
 
 
 def test_corrupt_or_foreign_saved_model_is_refused(run, tmp_path):

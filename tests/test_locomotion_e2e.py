@@ -4,11 +4,10 @@ import glob
 import json
 import os
 import re
-import shutil
 
 import pytest
 
-from conftest import ROOT
+from conftest import assert_one_line_error, assert_runs_copied_alone
 
 TASKS = ["HalfCheetah-v5", "Ant-v5", "Hopper-v5", "Walker2d-v5", "Reacher-v5", "InvertedPendulum-v5",
          "InvertedDoublePendulum-v5"]
@@ -63,12 +62,7 @@ def test_no_kernel_retraces_after_the_first_epoch(run, tmp_path, script):
 
 @pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py"])
 def test_script_copied_alone_into_an_empty_folder_runs(run, tmp_path, script):
-    lone = tmp_path / "elsewhere"
-    lone.mkdir()
-    shutil.copy(os.path.join(ROOT, script), lone)
-    p = run(str(lone / script), "--env-id", "InvertedPendulum-v5", *TINY, cwd=lone)
-    assert p.returncode == 0, p.stderr
-    assert os.listdir(lone / "runs")
+    assert_runs_copied_alone(script, ["--env-id", "InvertedPendulum-v5", *TINY], tmp_path)
 
 
 BAD_INPUTS = [
@@ -95,10 +89,7 @@ BAD_INPUTS = [
 @pytest.mark.parametrize("args,message", BAD_INPUTS, ids=[" ".join(a) for a, _ in BAD_INPUTS])
 def test_bad_input_gets_one_clear_line(run, tmp_path, script, args, message):
     p = run(script, *args, timeout=120)
-    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
-    assert p.returncode != 0
-    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") and message in lines[0], p.stderr
-    assert not os.path.exists(tmp_path / "runs")
+    assert_one_line_error(p, script, message, tmp_path)
 
 
 def test_cv_samples_must_be_positive(run, tmp_path):
