@@ -14,16 +14,19 @@ import io
 import json
 import math
 import os
+import pickle
 import re
+import signal
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Literal, NamedTuple, Optional
 
 import equinox as eqx
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import optax
 import tyro
@@ -46,6 +49,20 @@ class Args:
     """save policy and critic to the run folder (`model.eqx`) at the end"""
     eval_model: Optional[str] = None
     """path of a saved `model.eqx`: evaluate it (deterministic mean action) and exit without training"""
+    resume: Optional[str] = None
+    """folder of an interrupted run: continue it from its checkpoint, with that folder's config.json"""
+    checkpoint_every: int = 25
+    """epochs between checkpoints (about a minute of training); each replaces the last; 0: only when stopped"""
+    keep_checkpoints: bool = False
+    """also keep the policy and critic of every checkpoint as models/model_STEP.eqx (for plots over training)"""
+    capture_video: bool = False
+    """record the first episode of each evaluation to videos/ in the run folder (headless MuJoCo rendering)"""
+    track: bool = False
+    """log to Weights & Biases (`pip install wandb`), CleanRL-style: the TensorBoard scalars are synced"""
+    wandb_project_name: str = "ppgi"
+    """the W&B project"""
+    wandb_entity: Optional[str] = None
+    """the W&B team or user; default: yours"""
 
     # Algorithm 2
     nu: float = 0.2
@@ -132,9 +149,31 @@ def resolve_env_id(env_id: str) -> str:
     return spec.id
 
 
-def make_env(env_id: str):
+class Resumable(gym.Wrapper):
+    """An env whose whole state reads and writes as `state`: MuJoCo's MjData (positions, velocities, warm
+    start, derived quantities), the time-limit counter and the env's RNG. A run resumed from a checkpoint thus
+    continues every episode bit for bit; vector envs reach `state` with get_attr / set_attr."""
+
+    @property
+    def state(self):
+        u = self.env.unwrapped
+        return dict(data=u.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=u.np_random.bit_generator.state)
+
+    @state.setter
+    def state(self, s):
+        u = self.env.unwrapped
+        mujoco.mj_copyData(u.data, u.model, s["data"])
+        self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
+        u.np_random.bit_generator.state = s["rng"]
+
+
+VIDEO_SIZE = 240  # pixels; CPU rendering (EGL on Mesa) costs ~25 ms a frame at this size, ~100 ms at 480
+
+
+def make_env(env_id: str, render=False):
     def thunk():
-        return gym.make(env_id)
+        kw = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
+        return Resumable(gym.make(env_id, **kw))
     return thunk
 
 
@@ -409,14 +448,17 @@ def make_policy(actor, rng, deterministic=False):
     return policy
 
 
-def evaluate(env, actor, n_episodes):
-    """Mean return and length of n episodes with the deterministic mean action, on a separate env."""
+def evaluate(env, actor, n_episodes, frames=None):
+    """Mean return and length of n episodes with the deterministic mean action, on a separate env. With a
+    `frames` list, the first episode's rendered frames are appended to it."""
     policy, returns, lengths = make_policy(actor, None, deterministic=True), [], []
     low, high = env.action_space.low, env.action_space.high
-    for _ in range(n_episodes):
+    for i in range(n_episodes):
         o, _ = env.reset()
         done, ret, length = False, 0.0, 0
         while not done:
+            if frames is not None and i == 0:
+                frames.append(env.render())
             o, r, term, trunc, _ = env.step(np.clip(policy(o[None].astype(np.float32))[0], low, high))
             done, ret, length = term or trunc, ret + float(r), length + 1
         returns.append(ret)
@@ -452,14 +494,43 @@ def resolve_args(args: Args) -> Args:
     check(args.total_timesteps >= S, f"--total-timesteps {args.total_timesteps} is below one epoch; "
           f"the minimum is steps-per-epoch = {S}")
     check(args.buffer_size >= S, f"--buffer-size {args.buffer_size} must hold one epoch ({S} transitions)")
+    check(args.checkpoint_every >= 0, f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    check_extras(args, env_id)
     return Args(**asdict(args) | dict(env_id=env_id, num_envs=num_envs))
+
+
+def check_extras(args, env_id):
+    """--capture-video and --track need more than training does: check them before anything is written."""
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL (a GPU, or Mesa's CPU renderer); or osmesa
+        env = None
+        try:
+            env = make_env(env_id, render=True)()
+            env.reset(seed=0)
+            env.render()
+            import imageio_ffmpeg  # noqa: F401, PLC0415 - writes the mp4 files
+        except Exception as e:
+            raise UsageError(f"--capture-video cannot render or encode (MUJOCO_GL={os.environ['MUJOCO_GL']}): "
+                             f"{type(e).__name__}: {e}".splitlines()[0] + "; README: Videos") from None
+        finally:
+            if env is not None:
+                env.close()
+    if args.track:
+        import importlib.util  # noqa: PLC0415
+        if importlib.util.find_spec("wandb") is None:
+            raise UsageError("--track needs Weights & Biases: pip install wandb")
 
 
 def make_vector_env(env_id, num_envs, seed):
     fns = [make_env(env_id) for _ in range(num_envs)]
     mode = gym.vector.AutoresetMode.SAME_STEP  # the final obs comes in info["final_obs"], the reset obs as obs
+    # The env processes ignore SIGINT / SIGTERM (a Ctrl-C reaches the whole process group): the main process
+    # alone decides when to stop, at the end of an epoch, after writing a checkpoint.
+    handlers = [signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)]
     envs = (gym.vector.SyncVectorEnv(fns, autoreset_mode=mode) if num_envs == 1
             else gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode, context="fork"))
+    for sig, h in zip((signal.SIGINT, signal.SIGTERM), handlers):
+        signal.signal(sig, h)
     obs, _ = envs.reset(seed=seed)  # seeds env i with seed + i
     return envs, obs.astype(np.float32)
 
@@ -475,20 +546,165 @@ def save_model(path, actor, critic):
     os.replace(tmp, path)  # atomic: no half-written model survives a kill
 
 
+# ---------------------------------------------------------------- checkpoints, interrupts, divergence
+CHECKPOINT = "checkpoint.ckpt"
+
+
+class Stopped(Exception):
+    """Training stopped before its end (a signal, or NaN/inf): one line on stderr and exit with `code`."""
+
+    def __init__(self, msg, code):
+        super().__init__(msg)
+        self.code = code
+
+
+class Interrupts:
+    """SIGINT / SIGTERM only set `signum`: the loop finishes its epoch, writes a checkpoint and stops.
+    A second signal exits at once, keeping the last checkpoint written."""
+
+    def __init__(self):
+        self.signum = None
+        self.previous = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def handle(self, signum, frame):
+        if self.signum is not None:
+            print(f"{SCRIPT}: second {signal.Signals(signum).name}: stopped at once; the last checkpoint is kept",
+                  file=sys.stderr)
+            os._exit(128 + signum)
+        self.signum = signum
+
+    def restore(self):
+        for sig, h in self.previous.items():
+            signal.signal(sig, h)
+
+
+def save_checkpoint(path, header, learner, buf: Buffer, env_states):
+    """Everything a run needs to continue bit for bit, in one file replaced atomically (written beside,
+    fsynced, renamed: a kill at any moment leaves the previous checkpoint or the new one, never half of one).
+    Layout: a JSON header line, then .npy records: the learner's arrays in leaf order, the filled rows of B
+    and the pickled env states."""
+    n = int(buf.size)
+    arrays = [np.asarray(x) for x in jax.tree_util.tree_leaves(eqx.filter(learner, eqx.is_array))]
+    arrays += [np.asarray(x)[:n] for x in buf.data]
+    arrays.append(np.frombuffer(pickle.dumps(env_states), np.uint8))
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(json.dumps(header | dict(script=SCRIPT, n_arrays=len(arrays), buffer_ptr=int(buf.ptr),
+                                         buffer_size=n)).encode() + b"\n")
+        for a in arrays:
+            np.save(f, a, allow_pickle=False)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path):
+    """The header and the arrays of a checkpoint file; a truncated or foreign file is one clear line."""
+    try:
+        with open(path, "rb") as f:
+            header = json.loads(f.readline())
+            arrays = [np.load(f, allow_pickle=False) for _ in range(header["n_arrays"])]
+        return header, arrays
+    except (OSError, ValueError, KeyError, TypeError, EOFError):
+        raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
+
+
+def restore_checkpoint(header, arrays, learner, buf: Buffer):
+    """Put the checkpoint's arrays into the fresh learner and buffer (same shapes, or one clear line)."""
+    params, static = eqx.partition(learner, eqx.is_array)
+    like, treedef = jax.tree_util.tree_flatten(params)
+    n, k = header["buffer_size"], len(like)
+    ok = len(arrays) == k + len(buf.data) + 1 and all(
+        a.shape == x.shape and a.dtype == x.dtype for a, x in zip(arrays[:k], like)) and all(
+        a.shape == (n, *x.shape[1:]) for a, x in zip(arrays[k:-1], buf.data)) and n <= buf.data.reward.shape[0]
+    if not ok:
+        raise UsageError("the checkpoint's arrays do not fit this run's networks and buffer")
+    learner = eqx.combine(jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a) if isinstance(x, jax.Array) else a
+                                                            for a, x in zip(arrays[:k], like)]), static)
+    data = Transition(*(x.at[:n].set(a) for x, a in zip(buf.data, arrays[k:-1])))
+    return learner, Buffer(data, jnp.int32(header["buffer_ptr"]), jnp.int32(n)), pickle.loads(arrays[-1].tobytes())
+
+
+def load_run(args: Args, argv):
+    """--resume RUN_DIR: the run's own config.json and checkpoint, all checked before anything is touched."""
+    run_dir = args.resume
+    given = [a.split("=")[0] for a in argv if a.startswith("--") and a.split("=")[0] != "--resume"]
+    if given:
+        raise UsageError(f"--resume continues a run with its own config.json; drop {given[0]}")
+    if not os.path.isdir(run_dir):
+        raise UsageError(f"no run folder {run_dir}")
+    cfg = read_config(run_dir)
+    path = os.path.join(run_dir, CHECKPOINT)
+    if not os.path.isfile(path):
+        raise UsageError(f"no checkpoint in {run_dir}: nothing to resume (see --checkpoint-every)")
+    header, arrays = read_checkpoint(path)
+    if header.get("script") != SCRIPT:
+        raise UsageError(f"{path} was written by {header.get('script')}, not {SCRIPT}")
+    theirs = header.get("config", {})
+    for k in (f.name for f in fields(Args)):
+        if theirs.get(k) != cfg[k]:
+            raise UsageError(f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, "
+                             f"config.json says {cfg[k]!r}")
+    args = resolve_args(Args(**{f.name: cfg[f.name] for f in fields(Args)}))
+    if header["global_step"] >= args.total_timesteps // args.steps_per_epoch * args.steps_per_epoch:
+        raise UsageError(f"{run_dir} has finished ({header['global_step']} steps); nothing to resume")
+    return args, run_dir, (header, arrays)
+
+
+def first_nonfinite(named: dict):
+    """The name of the first quantity (a number or a pytree of arrays) holding a NaN or inf, else None."""
+    for name, x in named.items():
+        for leaf in jax.tree_util.tree_leaves(x):
+            if isinstance(leaf, (float, np.ndarray, jax.Array)) and not np.isfinite(leaf).all():
+                return name
+    return None
+
+
+def truncate_progress(path, step):
+    """A resumed run continues the interrupted one's progress.csv: rows logged after the checkpoint's step
+    are dropped (the run redoes them, identically). Returns the columns, or None if nothing was logged."""
+    if not os.path.isfile(path):
+        return None
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return None
+    tmp = f"{path}.tmp"
+    with open(tmp, "w", newline="") as f:
+        csv.writer(f).writerows([rows[0]] + [r for r in rows[1:] if int(r[0]) <= step])
+    os.replace(tmp, path)
+    return rows[0]
+
+
+def write_video(path, frames, fps):
+    import imageio  # noqa: PLC0415 - only --capture-video writes videos
+    tmp = f"{path}.tmp.mp4"
+    imageio.mimwrite(tmp, frames, fps=fps)
+    os.replace(tmp, path)
+
+
+def read_config(run_dir) -> dict:
+    """A run folder's config.json, which must be a run of this script."""
+    path = os.path.join(run_dir, "config.json")
+    try:
+        with open(path) as f:
+            cfg = json.load(f)
+        if cfg["script"] == SCRIPT and all(f.name in cfg for f in fields(Args)):
+            return cfg
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
+
+
 def evaluate_saved(args: Args):
     """--eval-model: rebuild the networks from the run's config.json, load the weights and evaluate."""
     path = args.eval_model
-    cfg_path = os.path.join(os.path.dirname(os.path.abspath(path)), "config.json")
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
     check_positive(args, ("n_eval_episodes", "num_envs"))
-    try:
-        with open(cfg_path) as f:
-            cfg = json.load(f)
-        env_id = cfg["env_id"]
-        assert cfg["script"] == SCRIPT
-    except (OSError, ValueError, KeyError, AssertionError):
-        raise UsageError(f"{cfg_path} is missing or is not the config of a {SCRIPT} run") from None
+    folder = os.path.dirname(os.path.abspath(path))  # the run folder, or its models/ (--keep-checkpoints)
+    cfg = read_config(os.path.dirname(folder) if os.path.basename(folder) == "models" else folder)
+    env_id = cfg["env_id"]
     env = gym.make(resolve_env_id(env_id))
     env.reset(seed=args.seed)
     actor, critic, _ = build_models(env.observation_space.shape[0], env.action_space.shape[0], 0.0,
@@ -505,115 +721,177 @@ def evaluate_saved(args: Args):
 
 
 # ---------------------------------------------------------------- training loop (Algorithm 2)
-def train(args: Args):
+def train(args: Args, run_dir=None, checkpoint=None):
+    """Algorithm 2 in a new run folder, or, with `run_dir` and `checkpoint` (from load_run), the continuation
+    of an interrupted run in its own folder, bit for bit."""
     S = args.steps_per_epoch // args.num_envs  # vector steps per epoch
     num_epochs = args.total_timesteps // args.steps_per_epoch
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
-    try:
-        os.makedirs(run_dir)
-    except OSError as e:
-        raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(asdict(args) | dict(script=SCRIPT), f, indent=2)
+    if run_dir is None:
+        run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        try:
+            os.makedirs(run_dir)
+            with open(os.path.join(run_dir, "config.json"), "w") as f:
+                json.dump(asdict(args) | dict(script=SCRIPT), f, indent=2)
+        except OSError as e:
+            raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
+    ckpt_path = os.path.join(run_dir, CHECKPOINT)
 
     envs, obs = make_vector_env(args.env_id, args.num_envs, args.seed)  # fork before JAX starts threads
-    eval_env = gym.make(args.env_id)
+    eval_env = make_env(args.env_id, render=args.capture_video)()
     eval_env.reset(seed=args.seed + 10_000)
     od, ad = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     rng = np.random.default_rng(args.seed)
     key, model_key = jax.random.split(jax.random.PRNGKey(args.seed))
     actor, critic, value = build_models(od, ad, args.log_std_init, model_key)
-    critic_target = critic
     pi_opt, q_opt, v_opt = optax.adam(args.policy_lr), optax.adam(args.critic_lr), optax.adam(args.vf_lr)
     pi_state, q_state, v_state = (o.init(eqx.filter(m, eqx.is_array)) for o, m in
                                   ((pi_opt, actor), (q_opt, critic), (v_opt, value)))
+    learner = (actor, critic, critic, value, pi_state, q_state, v_state, key)  # critic twice: the target starts equal
     buf = buffer_init(args.buffer_size, od, ad)
+    print(f"replay buffer: {sum(x.nbytes for x in buf.data) / 2**20:.1f} MiB for {args.buffer_size} transitions",
+          file=sys.stderr)  # allocated in full here: its size never changes during the run
     ep_ret, ep_len, finished = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64), []
+    start_epoch, global_step, elapsed, last_return, ckpt_step = 0, 0, 0.0, float("nan"), None
+    if checkpoint is not None:
+        header, arrays = checkpoint
+        learner, buf, env_states = restore_checkpoint(header, arrays, learner, buf)
+        envs.set_attr("state", env_states["train"])
+        eval_env.state = env_states["eval"]
+        rng.bit_generator.state = header["rng"]
+        obs, ep_ret, ep_len = (np.asarray(header[k], dt) for k, dt in (("obs", np.float32), ("ep_ret", np.float64),
+                                                                       ("ep_len", np.int64)))
+        start_epoch, global_step, elapsed, last_return = (header[k] for k in ("epoch", "global_step", "elapsed",
+                                                                              "last_return"))
+        ckpt_step = global_step
+    actor, critic, critic_target, value, pi_state, q_state, v_state, key = learner
 
+    if args.track:
+        import wandb  # noqa: PLC0415 - optional; checked in resolve_args
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=asdict(args), name=os.path.basename(run_dir), id=os.path.basename(run_dir),
+                   resume="allow", save_code=True)
     from tensorboardX import SummaryWriter  # noqa: PLC0415 - only a training run writes events
     from tqdm import tqdm  # noqa: PLC0415
-    writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
-    csv_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
-    csv_writer = None
+    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint else None)  # drop events past the checkpoint
+    if checkpoint is None:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    columns = truncate_progress(os.path.join(run_dir, "progress.csv"), global_step) if checkpoint else None
+    csv_file = open(os.path.join(run_dir, "progress.csv"), "a" if columns else "w", newline="")
+    csv_writer = csv.DictWriter(csv_file, fieldnames=columns) if columns else None
     print(f"{args.env_id}: {num_epochs} epochs x {args.steps_per_epoch} steps, {args.num_envs} envs, nu={args.nu}, "
-          f"run folder {run_dir}", file=sys.stderr)
-    bar = tqdm(total=num_epochs * args.steps_per_epoch, unit="step", disable=not sys.stderr.isatty(), dynamic_ncols=True)
-    start, global_step, last_return = time.time(), 0, float("nan")
+          f"run folder {run_dir}" + (f", resumed at step {global_step}" if checkpoint else ""), file=sys.stderr)
+    bar = tqdm(total=num_epochs * args.steps_per_epoch, initial=global_step, unit="step",
+               disable=not sys.stderr.isatty(), dynamic_ncols=True)
+    interrupts = Interrupts()
+    start = time.time() - elapsed
+    try:
+        for epoch in range(start_epoch, num_epochs):
+            nu = nu_at(epoch, args)
+            t0 = time.time()
+            n_done = len(finished)
+            d, obs = collect(envs, make_policy(actor, rng), obs, S, ep_ret, ep_len, finished)  # Alg. 2 line 8
+            global_step += args.steps_per_epoch
+            t_rollout = time.time() - t0
 
-    for epoch in range(num_epochs):
-        nu = nu_at(epoch, args)
-        t0 = time.time()
-        n_done = len(finished)
-        d, obs = collect(envs, make_policy(actor, rng), obs, S, ep_ret, ep_len, finished)  # Alg. 2 line 8
-        global_step += args.steps_per_epoch
-        t_rollout = time.time() - t0
+            flat = lambda x: x.reshape(S * args.num_envs, *x.shape[2:])
+            buf = buffer_add(buf, Transition(flat(d.obs), flat(d.action_exec), flat(d.reward), flat(d.next_obs),
+                                             flat(d.terminated)))  # Alg. 2 line 9
+            t0 = time.time()
+            key, kq, kp = jax.random.split(key, 3)
+            critic, critic_target, q_state, qf_loss = critic_phase(critic, critic_target, q_state, actor, buf, kq,
+                                                                   args.critic_iters, args.batch_size, args.gamma,
+                                                                   args.polyak, q_opt)
+            qf_loss = float(qf_loss)
+            t_critic = time.time() - t0
 
-        flat = lambda x: x.reshape(S * args.num_envs, *x.shape[2:])
-        buf = buffer_add(buf, Transition(flat(d.obs), flat(d.action_exec), flat(d.reward), flat(d.next_obs),
-                                         flat(d.terminated)))  # Alg. 2 line 9
-        t0 = time.time()
-        key, kq, kp = jax.random.split(key, 3)
-        critic, critic_target, q_state, qf_loss = critic_phase(critic, critic_target, q_state, actor, buf, kq,
-                                                               args.critic_iters, args.batch_size, args.gamma,
-                                                               args.polyak, q_opt)
-        qf_loss = float(qf_loss)
-        t_critic = time.time() - t0
+            t0 = time.time()
+            adv, ret = advantages(value, d, args.gamma, args.gae_lambda)
+            nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
+            data = OnPolicyBatch(flat(d.obs), flat(d.action), adv)  # Alg. 2 line 18: l = A_hat, b = nu
+            actor, pi_state, pstats = policy_phase(actor, pi_state, critic, data, buf, kp, nu_j, nu_j,
+                                                   args.pi_iters, args.policy_batch_size, args.eta == "recent",
+                                                   args.clip_coef, args.target_kl, pi_opt)
+            pstats = {k: float(v) for k, v in pstats.items()}
+            t_policy = time.time() - t0
 
-        t0 = time.time()
-        adv, ret = advantages(value, d, args.gamma, args.gae_lambda)
-        nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
-        data = OnPolicyBatch(flat(d.obs), flat(d.action), adv)  # Alg. 2 line 18: l = A_hat, b = nu
-        actor, pi_state, pstats = policy_phase(actor, pi_state, critic, data, buf, kp, nu_j, nu_j,
-                                               args.pi_iters, args.policy_batch_size, args.eta == "recent", args.clip_coef,
-                                               args.target_kl, pi_opt)
-        pstats = {k: float(v) for k, v in pstats.items()}
-        t_policy = time.time() - t0
+            t0 = time.time()
+            value, v_state, v_loss = value_phase(value, v_state, data.obs, ret, args.v_iters, v_opt)
+            v_loss = float(v_loss)
+            t_value = time.time() - t0
 
-        t0 = time.time()
-        value, v_state, v_loss = value_phase(value, v_state, data.obs, ret, args.v_iters, v_opt)
-        v_loss = float(v_loss)
-        t_value = time.time() - t0
+            # A NaN or inf stops the run before it is logged or checkpointed: the last checkpoint stays good.
+            bad = first_nonfinite({"observations": d.next_obs, "rewards": d.reward, "critic loss": qf_loss,
+                                   "policy loss": pstats["policy_loss"], "value loss": v_loss,
+                                   "critic parameters": critic, "policy parameters": actor, "value parameters": value})
+            if bad:
+                kept = f"the last good checkpoint is {ckpt_path} (step {ckpt_step})" if ckpt_step else "no checkpoint was written"
+                raise Stopped(f"error: NaN or inf in the {bad} at step {global_step} (epoch {epoch}); "
+                              f"stopped, nothing saved from this epoch; {kept}", 1)
 
-        is_eval = epoch == num_epochs - 1 or (args.eval_every and (epoch + 1) % args.eval_every == 0)
-        ev = evaluate(eval_env, actor, args.n_eval_episodes) if is_eval else {}
-        new = finished[n_done:]
-        if new:
-            last_return = float(np.mean([r for r, _ in new]))
-        sps = global_step / (time.time() - start)
-        row = {"global_step": global_step, "epoch": epoch, "wall_time": round(time.time() - start, 3),
-               "charts/nu": nu, "charts/episodic_return": last_return if new else "",
-               "charts/episodic_length": float(np.mean([n for _, n in new])) if new else "",
-               "charts/episodes": len(new),
-               "eval/episodic_return": ev.get("episodic_return", ""),
-               "losses/qf_loss": qf_loss, "losses/value_loss": v_loss,
-               **{f"losses/{k}": v for k, v in pstats.items()},
-               "charts/policy_std": float(np.exp(np.asarray(actor.log_std)).mean()), "charts/SPS": int(sps),
-               "time/rollout": t_rollout, "time/critic": t_critic, "time/policy": t_policy, "time/value": t_value}
-        for k, v in row.items():
-            if k not in ("global_step", "epoch", "wall_time") and v != "":
-                writer.add_scalar(k, v, global_step)
-        if csv_writer is None:
-            csv_writer = csv.DictWriter(csv_file, fieldnames=list(row))
-            csv_writer.writeheader()
-        csv_writer.writerow(row)
-        csv_file.flush()
-        bar.update(args.steps_per_epoch)
-        bar.set_postfix(dict(SPS=int(sps), ret=f"{last_return:.1f}", nu=nu))
-        if bar.disable and (is_eval or epoch % 10 == 0):
-            print(f"epoch {epoch} step {global_step}: charts/episodic_return={last_return:.1f} "
-                  + (f"eval/episodic_return={ev['episodic_return']:.1f} " if ev else "") + f"SPS={int(sps)}",
-                  file=sys.stderr)
+            is_eval = epoch == num_epochs - 1 or (args.eval_every and (epoch + 1) % args.eval_every == 0)
+            frames = [] if is_eval and args.capture_video else None
+            ev = evaluate(eval_env, actor, args.n_eval_episodes, frames) if is_eval else {}
+            if frames:
+                os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
+                write_video(os.path.join(run_dir, "videos", f"eval_{global_step:09d}.mp4"), frames,
+                            eval_env.metadata["render_fps"])
+            new = finished[n_done:]
+            if new:
+                last_return = float(np.mean([r for r, _ in new]))
+            sps = global_step / (time.time() - start)
+            row = {"global_step": global_step, "epoch": epoch, "wall_time": round(time.time() - start, 3),
+                   "charts/nu": nu, "charts/episodic_return": last_return if new else "",
+                   "charts/episodic_length": float(np.mean([n for _, n in new])) if new else "",
+                   "charts/episodes": len(new),
+                   "eval/episodic_return": ev.get("episodic_return", ""),
+                   "losses/qf_loss": qf_loss, "losses/value_loss": v_loss,
+                   **{f"losses/{k}": v for k, v in pstats.items()},
+                   "charts/policy_std": float(np.exp(np.asarray(actor.log_std)).mean()), "charts/SPS": int(sps),
+                   "time/rollout": t_rollout, "time/critic": t_critic, "time/policy": t_policy, "time/value": t_value}
+            for k, v in row.items():
+                if k not in ("global_step", "epoch", "wall_time") and v != "":
+                    writer.add_scalar(k, v, global_step)
+            if csv_writer is None:
+                csv_writer = csv.DictWriter(csv_file, fieldnames=list(row))
+                csv_writer.writeheader()
+            csv_writer.writerow(row)
+            csv_file.flush()
+            bar.update(args.steps_per_epoch)
+            bar.set_postfix(dict(SPS=int(sps), ret=f"{last_return:.1f}", nu=nu))
+            if bar.disable and (is_eval or epoch % 10 == 0):
+                print(f"epoch {epoch} step {global_step}: charts/episodic_return={last_return:.1f} "
+                      + (f"eval/episodic_return={ev['episodic_return']:.1f} " if ev else "") + f"SPS={int(sps)}",
+                      file=sys.stderr)
 
-    bar.close()
-    if args.save_model:
-        save_model(os.path.join(run_dir, "model.eqx"), actor, critic)
-        print(f"model saved to {os.path.join(run_dir, 'model.eqx')}", file=sys.stderr)
-    writer.close()
-    csv_file.close()
-    envs.close()
-    eval_env.close()
+            last = epoch == num_epochs - 1
+            if interrupts.signum or (args.checkpoint_every and ((epoch + 1) % args.checkpoint_every == 0 or last)):
+                learner = (actor, critic, critic_target, value, pi_state, q_state, v_state, key)
+                header = dict(config=asdict(args), global_step=global_step, epoch=epoch + 1,
+                              elapsed=time.time() - start, last_return=last_return, rng=rng.bit_generator.state,
+                              obs=obs.tolist(), ep_ret=ep_ret.tolist(), ep_len=ep_len.tolist())
+                save_checkpoint(ckpt_path, header, learner, buf,
+                                dict(train=envs.get_attr("state"), eval=eval_env.state))
+                ckpt_step = global_step
+                if args.keep_checkpoints:
+                    os.makedirs(os.path.join(run_dir, "models"), exist_ok=True)
+                    save_model(os.path.join(run_dir, "models", f"model_{global_step:09d}.eqx"), actor, critic)
+            if interrupts.signum and not last:
+                name = signal.Signals(interrupts.signum).name
+                raise Stopped(f"{name} at step {global_step} (epoch {epoch}): checkpoint written; "
+                              f"resume with: python {SCRIPT} --resume {run_dir}", 128 + interrupts.signum)
+
+        if args.save_model:
+            save_model(os.path.join(run_dir, "model.eqx"), actor, critic)
+            print(f"model saved to {os.path.join(run_dir, 'model.eqx')}", file=sys.stderr)
+    finally:
+        interrupts.restore()
+        bar.close()
+        writer.close()
+        csv_file.close()
+        envs.close()
+        eval_env.close()
+        if args.track:
+            wandb.finish()
     return run_dir
 
 
@@ -634,10 +912,17 @@ def parse_args(argv=None) -> Args:
 def main(argv=None):
     args = parse_args(argv)
     try:
-        return evaluate_saved(args) if args.eval_model else train(resolve_args(args))
+        if args.eval_model:
+            return evaluate_saved(args)
+        if args.resume:
+            return train(*load_run(args, sys.argv[1:] if argv is None else argv))
+        return train(resolve_args(args))
     except UsageError as e:
         print(f"{SCRIPT}: error: {e}", file=sys.stderr)
         sys.exit(2)
+    except Stopped as e:
+        print(f"{SCRIPT}: {e}", file=sys.stderr)
+        sys.exit(e.code)
 
 
 if __name__ == "__main__":

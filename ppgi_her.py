@@ -15,16 +15,19 @@ import io
 import json
 import math
 import os
+import pickle
 import re
+import signal
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Literal, NamedTuple, Optional
 
 import equinox as eqx
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import optax
 import tyro
@@ -46,6 +49,20 @@ class Args:
     """save policy, critic and normaliser to the run folder (`model.eqx`) at the end"""
     eval_model: Optional[str] = None
     """path of a saved `model.eqx`: evaluate it (deterministic mean action) and exit without training"""
+    resume: Optional[str] = None
+    """folder of an interrupted run: continue it from its checkpoint, with that folder's config.json"""
+    checkpoint_every: int = 1
+    """epochs between checkpoints (about a minute of FetchPush); each replaces the last; 0: only when stopped"""
+    keep_checkpoints: bool = False
+    """also keep the policy, critic and normaliser of every checkpoint as models/model_STEP.eqx (Fig. 10)"""
+    capture_video: bool = False
+    """record the first episode of each evaluation to videos/ in the run folder (headless MuJoCo rendering)"""
+    track: bool = False
+    """log to Weights & Biases (`pip install wandb`), CleanRL-style: the TensorBoard scalars are synced"""
+    wandb_project_name: str = "ppgi"
+    """the W&B project"""
+    wandb_entity: Optional[str] = None
+    """the W&B team or user; default: yours"""
 
     # Algorithm 2 / Sec. 5.3
     nu: Optional[float] = None
@@ -142,10 +159,32 @@ def resolve_env_id(env_id: str) -> str:
     return spec.id
 
 
-def make_env(env_id: str):
+class Resumable(gym.Wrapper):
+    """An env whose whole state reads and writes as `state`: MuJoCo's MjData (positions, velocities, warm
+    start, derived quantities), the time-limit counter and the env's RNG. A run resumed from a checkpoint thus
+    continues bit for bit (checkpoints fall between episodes, so the goal is not kept); vector envs reach `state` with get_attr / set_attr."""
+
+    @property
+    def state(self):
+        u = self.env.unwrapped
+        return dict(data=u.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=u.np_random.bit_generator.state)
+
+    @state.setter
+    def state(self, s):
+        u = self.env.unwrapped
+        mujoco.mj_copyData(u.data, u.model, s["data"])
+        self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
+        u.np_random.bit_generator.state = s["rng"]
+
+
+VIDEO_SIZE = 240  # pixels; CPU rendering (EGL on Mesa) costs ~25 ms a frame at this size, ~100 ms at 480
+
+
+def make_env(env_id: str, render=False):
     def thunk():
         _register_robotics()
-        return gym.make(env_id)
+        kw = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
+        return Resumable(gym.make(env_id, **kw))
     return thunk
 
 
@@ -446,9 +485,10 @@ class Episodes(NamedTuple):
     success_any: np.ndarray  # [E]: success at any step (what the original code counted)
 
 
-def run_episodes(envs, policy, n_episodes, T) -> Episodes:
+def run_episodes(envs, policy, n_episodes, T, frames=None) -> Episodes:
     """Fixed-length episodes on all envs at once, all reset together (no transition crosses a reset).
-    `policy(obs, goal) -> action` is called once per vector step for all envs."""
+    `policy(obs, goal) -> action` is called once per vector step for all envs. With a `frames` list, the
+    first episode of env 0 is rendered into it."""
     n = envs.num_envs
     rounds = -(-n_episodes // n)
     sp = envs.single_observation_space
@@ -463,6 +503,8 @@ def run_episodes(envs, policy, n_episodes, T) -> Episodes:
         o, _ = envs.reset()
         out.goal[i] = o["desired_goal"]
         for t in range(T):
+            if frames is not None and r == 0:
+                frames.append(envs.render()[0])
             out.obs[i, t], out.ag[i, t] = o["observation"], o["achieved_goal"]  # float64 -> float32 here
             a = policy(out.obs[i, t], out.goal[i])
             out.action[i, t], out.action_exec[i, t] = a, np.clip(a, low, high)
@@ -505,8 +547,8 @@ def make_policy(actor, norm, rng, act_space, strong_exploration=False, determini
     return policy
 
 
-def evaluate(envs, actor, norm, n_episodes, T):
-    ep = run_episodes(envs, make_policy(actor, norm, None, None, deterministic=True), n_episodes, T)
+def evaluate(envs, actor, norm, n_episodes, T, frames=None):
+    ep = run_episodes(envs, make_policy(actor, norm, None, None, deterministic=True), n_episodes, T, frames)
     return dict(success_rate=ep.success.mean(), success_rate_any=ep.success_any.mean(),
                 episodic_return=ep.reward.sum(1).mean())
 
@@ -542,6 +584,8 @@ def resolve_args(args: Args) -> Args:
     check(args.total_timesteps >= E * T, f"--total-timesteps {args.total_timesteps} is below one cycle; "
           f"the minimum is episodes-per-cycle x {T} = {E * T}")
     check(args.buffer_size >= E * T, f"--buffer-size {args.buffer_size} must hold one cycle ({E * T} transitions)")
+    check(args.checkpoint_every >= 0, f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    check_extras(args, env_id)
     return Args(**asdict(args) | dict(
         env_id=env_id, num_envs=num_envs,
         nu=args.nu if args.nu is not None else (0.4 if reach else 0.8),
@@ -549,11 +593,38 @@ def resolve_args(args: Args) -> Args:
         cycles_per_epoch=args.cycles_per_epoch or (10 if reach else 16)))
 
 
-def make_vector_env(env_id, num_envs, seed):
-    fns = [make_env(env_id) for _ in range(num_envs)]
+def check_extras(args, env_id):
+    """--capture-video and --track need more than training does: check them before anything is written."""
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL (a GPU, or Mesa's CPU renderer); or osmesa
+        env = None
+        try:
+            env = make_env(env_id, render=True)()
+            env.reset(seed=0)
+            env.render()
+            import imageio_ffmpeg  # noqa: F401, PLC0415 - writes the mp4 files
+        except Exception as e:
+            raise UsageError(f"--capture-video cannot render or encode (MUJOCO_GL={os.environ['MUJOCO_GL']}): "
+                             f"{type(e).__name__}: {e}".splitlines()[0] + "; README: Videos") from None
+        finally:
+            if env is not None:
+                env.close()
+    if args.track:
+        import importlib.util  # noqa: PLC0415
+        if importlib.util.find_spec("wandb") is None:
+            raise UsageError("--track needs Weights & Biases: pip install wandb")
+
+
+def make_vector_env(env_id, num_envs, seed, render=False):
+    fns = [make_env(env_id, render) for _ in range(num_envs)]
     mode = gym.vector.AutoresetMode.DISABLED  # we reset all envs together after each fixed-length episode
+    # The env processes ignore SIGINT / SIGTERM (a Ctrl-C reaches the whole process group): the main process
+    # alone decides when to stop, at the end of a cycle, after writing a checkpoint.
+    handlers = [signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)]
     envs = (gym.vector.SyncVectorEnv(fns, autoreset_mode=mode) if num_envs == 1
             else gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode, context="fork"))
+    for sig, h in zip((signal.SIGINT, signal.SIGTERM), handlers):
+        signal.signal(sig, h)
     envs.reset(seed=seed)  # seeds env i with seed + i; later resets continue each env's own stream
     return envs
 
@@ -570,21 +641,172 @@ def save_model(path, actor, critic, obs_stats, goal_stats):
     os.replace(tmp, path)  # atomic: no half-written model survives a kill
 
 
+# ---------------------------------------------------------------- checkpoints, interrupts, divergence
+CHECKPOINT = "checkpoint.ckpt"
+
+
+class Stopped(Exception):
+    """Training stopped before its end (a signal, or NaN/inf): one line on stderr and exit with `code`."""
+
+    def __init__(self, msg, code):
+        super().__init__(msg)
+        self.code = code
+
+
+class Interrupts:
+    """SIGINT / SIGTERM only set `signum`: the loop finishes its cycle, writes a checkpoint and stops.
+    A second signal exits at once, keeping the last checkpoint written."""
+
+    def __init__(self):
+        self.signum = None
+        self.previous = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def handle(self, signum, frame):
+        if self.signum is not None:
+            print(f"{SCRIPT}: second {signal.Signals(signum).name}: stopped at once; the last checkpoint is kept",
+                  file=sys.stderr)
+            os._exit(128 + signum)
+        self.signum = signum
+
+    def restore(self):
+        for sig, h in self.previous.items():
+            signal.signal(sig, h)
+
+
+def save_checkpoint(path, header, learner, buf: EpisodeBuffer, env_states):
+    """Everything a run needs to continue bit for bit, in one file replaced atomically (written beside,
+    fsynced, renamed: a kill at any moment leaves the previous checkpoint or the new one, never half of one).
+    Layout: a JSON header line, then .npy records: the learner's arrays in leaf order, the filled rows of B
+    and the pickled env states."""
+    n = buf.size
+    arrays = [np.asarray(x) for x in jax.tree_util.tree_leaves(eqx.filter(learner, eqx.is_array))]
+    arrays += [x[:n] for x in buffer_arrays(buf)]
+    arrays.append(np.frombuffer(pickle.dumps(env_states), np.uint8))
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(json.dumps(header | dict(script=SCRIPT, n_arrays=len(arrays), buffer_ptr=buf.ptr, buffer_size=n,
+                                         buffer_added=buf.n_added)).encode() + b"\n")
+        for a in arrays:
+            np.save(f, a, allow_pickle=False)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path):
+    """The header and the arrays of a checkpoint file; a truncated or foreign file is one clear line."""
+    try:
+        with open(path, "rb") as f:
+            header = json.loads(f.readline())
+            arrays = [np.load(f, allow_pickle=False) for _ in range(header["n_arrays"])]
+        return header, arrays
+    except (OSError, ValueError, KeyError, TypeError, EOFError):
+        raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
+
+
+def buffer_arrays(buf: EpisodeBuffer):
+    return buf.obs, buf.ag, buf.g, buf.actions, buf.rewards
+
+
+def restore_checkpoint(header, arrays, learner, buf: EpisodeBuffer):
+    """Put the checkpoint's arrays into the fresh learner and buffer (same shapes, or one clear line)."""
+    params, static = eqx.partition(learner, eqx.is_array)
+    like, treedef = jax.tree_util.tree_flatten(params)
+    n, k = header["buffer_size"], len(like)
+    ok = len(arrays) == k + len(buffer_arrays(buf)) + 1 and all(
+        a.shape == x.shape and a.dtype == x.dtype for a, x in zip(arrays[:k], like)) and all(
+        a.shape == (n, *x.shape[1:]) for a, x in zip(arrays[k:-1], buffer_arrays(buf))) and n <= buf.capacity
+    if not ok:
+        raise UsageError("the checkpoint's arrays do not fit this run's networks and buffer")
+    learner = eqx.combine(jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a) if isinstance(x, jax.Array) else a
+                                                            for a, x in zip(arrays[:k], like)]), static)
+    for x, a in zip(buffer_arrays(buf), arrays[k:-1]):
+        x[:n] = a
+    buf.ptr, buf.size, buf.n_added = header["buffer_ptr"], n, header["buffer_added"]
+    return learner, buf, pickle.loads(arrays[-1].tobytes())
+
+
+def load_run(args: Args, argv):
+    """--resume RUN_DIR: the run's own config.json and checkpoint, all checked before anything is touched."""
+    run_dir = args.resume
+    given = [a.split("=")[0] for a in argv if a.startswith("--") and a.split("=")[0] != "--resume"]
+    if given:
+        raise UsageError(f"--resume continues a run with its own config.json; drop {given[0]}")
+    if not os.path.isdir(run_dir):
+        raise UsageError(f"no run folder {run_dir}")
+    cfg = read_config(run_dir)
+    path = os.path.join(run_dir, CHECKPOINT)
+    if not os.path.isfile(path):
+        raise UsageError(f"no checkpoint in {run_dir}: nothing to resume (see --checkpoint-every)")
+    header, arrays = read_checkpoint(path)
+    if header.get("script") != SCRIPT:
+        raise UsageError(f"{path} was written by {header.get('script')}, not {SCRIPT}")
+    theirs = header.get("config", {})
+    for k in (f.name for f in fields(Args)):
+        if theirs.get(k) != cfg[k]:
+            raise UsageError(f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, "
+                             f"config.json says {cfg[k]!r}")
+    args = resolve_args(Args(**{f.name: cfg[f.name] for f in fields(Args)}))
+    steps_per_cycle = args.episodes_per_cycle * gym.spec(args.env_id).max_episode_steps
+    if header["global_step"] >= args.total_timesteps // steps_per_cycle * steps_per_cycle:
+        raise UsageError(f"{run_dir} has finished ({header['global_step']} steps); nothing to resume")
+    return args, run_dir, (header, arrays)
+
+
+def first_nonfinite(named: dict):
+    """The name of the first quantity (a number or a pytree of arrays) holding a NaN or inf, else None."""
+    for name, x in named.items():
+        for leaf in jax.tree_util.tree_leaves(x):
+            if isinstance(leaf, (float, np.ndarray, jax.Array)) and not np.isfinite(leaf).all():
+                return name
+    return None
+
+
+def truncate_progress(path, step):
+    """A resumed run continues the interrupted one's progress.csv: rows logged after the checkpoint's step
+    are dropped (the run redoes them, identically). Returns the columns, or None if nothing was logged."""
+    if not os.path.isfile(path):
+        return None
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return None
+    tmp = f"{path}.tmp"
+    with open(tmp, "w", newline="") as f:
+        csv.writer(f).writerows([rows[0]] + [r for r in rows[1:] if int(r[0]) <= step])
+    os.replace(tmp, path)
+    return rows[0]
+
+
+def write_video(path, frames, fps):
+    import imageio  # noqa: PLC0415 - only --capture-video writes videos
+    tmp = f"{path}.tmp.mp4"
+    imageio.mimwrite(tmp, frames, fps=fps)
+    os.replace(tmp, path)
+
+
+def read_config(run_dir) -> dict:
+    """A run folder's config.json, which must be a run of this script."""
+    path = os.path.join(run_dir, "config.json")
+    try:
+        with open(path) as f:
+            cfg = json.load(f)
+        if cfg["script"] == SCRIPT and all(f.name in cfg for f in fields(Args)):
+            return cfg
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
+
+
 def evaluate_saved(args: Args):
     """--eval-model: rebuild the networks from the run's config.json, load the weights and evaluate."""
     path = args.eval_model
-    cfg_path = os.path.join(os.path.dirname(os.path.abspath(path)), "config.json")
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
     check_positive(args, ("n_eval_episodes", "num_envs"))
-    try:
-        with open(cfg_path) as f:
-            cfg = json.load(f)
-        env_id = cfg["env_id"]
-        assert cfg["script"] == SCRIPT
-    except (OSError, ValueError, KeyError, AssertionError):
-        raise UsageError(f"{cfg_path} is missing or is not the config of a {SCRIPT} run") from None
-    env_id = resolve_env_id(env_id)
+    folder = os.path.dirname(os.path.abspath(path))  # the run folder, or its models/ (--keep-checkpoints)
+    cfg = read_config(os.path.dirname(folder) if os.path.basename(folder) == "models" else folder)
+    env_id = resolve_env_id(cfg["env_id"])
     num_envs = args.num_envs or math.gcd(args.n_eval_episodes, os.cpu_count() or 1)
     envs = make_vector_env(env_id, num_envs, args.seed)
     sp = envs.single_observation_space
@@ -603,123 +825,180 @@ def evaluate_saved(args: Args):
 
 
 # ---------------------------------------------------------------- training loop (Alg. 2 with HER, Sec. 5.3)
-def train(args: Args):
+def train(args: Args, run_dir=None, checkpoint=None):
+    """Algorithm 2 with HER in a new run folder, or, with `run_dir` and `checkpoint` (from load_run), the
+    continuation of an interrupted run in its own folder, bit for bit."""
     E, T = args.episodes_per_cycle, gym.spec(args.env_id).max_episode_steps
     steps_per_cycle = E * T
     num_cycles = args.total_timesteps // steps_per_cycle
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
-    try:
-        os.makedirs(run_dir)
-    except OSError as e:
-        raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(asdict(args) | dict(script=SCRIPT, episode_steps=T), f, indent=2)
+    if run_dir is None:
+        run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        try:
+            os.makedirs(run_dir)
+            with open(os.path.join(run_dir, "config.json"), "w") as f:
+                json.dump(asdict(args) | dict(script=SCRIPT, episode_steps=T), f, indent=2)
+        except OSError as e:
+            raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
+    ckpt_path = os.path.join(run_dir, CHECKPOINT)
 
-    envs = make_vector_env(args.env_id, args.num_envs, args.seed)  # fork the workers before JAX starts threads
+    envs = make_vector_env(args.env_id, args.num_envs, args.seed, args.capture_video)  # fork before JAX threads
     compute_reward = make_env(args.env_id)().unwrapped.compute_reward  # vectorised over a batch
     sp = envs.single_observation_space
     od, gd, ad = sp["observation"].shape[0], sp["desired_goal"].shape[0], envs.single_action_space.shape[0]
     rng = np.random.default_rng(args.seed)
     actor, critic, value = build_models(od, gd, ad, args.policy_std, jax.random.PRNGKey(args.seed))
-    critic_target = critic
     pi_opt, q_opt, v_opt = optax.adam(args.policy_lr), optax.adam(args.critic_lr), optax.adam(args.vf_lr)
     pi_state, q_state, v_state = (o.init(eqx.filter(m, eqx.is_array)) for o, m in
                                   ((pi_opt, actor), (q_opt, critic), (v_opt, value)))
+    learner = (actor, critic, critic, value, pi_state, q_state, v_state, stats_init(od), stats_init(gd))
     buf = EpisodeBuffer(args.buffer_size // T, T, od, gd, ad)
-    obs_stats, goal_stats = stats_init(od), stats_init(gd)
+    print(f"replay buffer: {sum(x.nbytes for x in buffer_arrays(buf)) / 2**20:.1f} MiB for {buf.capacity} episodes "
+          f"({buf.capacity * T} transitions)", file=sys.stderr)  # allocated in full here: it never grows
+    start_cycle, global_step, elapsed, last_eval, ckpt_step = 0, 0, 0.0, {}, None
+    if checkpoint is not None:
+        header, arrays = checkpoint
+        learner, buf, env_states = restore_checkpoint(header, arrays, learner, buf)
+        envs.set_attr("state", env_states["train"])
+        rng.bit_generator.state = header["rng"]
+        start_cycle, global_step, elapsed, last_eval = (header[k] for k in ("cycle", "global_step", "elapsed",
+                                                                            "last_eval"))
+        ckpt_step = global_step
+    actor, critic, critic_target, value, pi_state, q_state, v_state, obs_stats, goal_stats = learner
     future_p = 1 - 1 / (1 + args.her_k) if args.her else 0.0
 
+    if args.track:
+        import wandb  # noqa: PLC0415 - optional; checked in resolve_args
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=asdict(args), name=os.path.basename(run_dir), id=os.path.basename(run_dir),
+                   resume="allow", save_code=True)
     from tensorboardX import SummaryWriter  # noqa: PLC0415 - only a training run writes events
     from tqdm import tqdm  # noqa: PLC0415
-    writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
-    csv_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
-    csv_writer = None
+    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint else None)  # drop events past the checkpoint
+    if checkpoint is None:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    columns = truncate_progress(os.path.join(run_dir, "progress.csv"), global_step) if checkpoint else None
+    csv_file = open(os.path.join(run_dir, "progress.csv"), "a" if columns else "w", newline="")
+    csv_writer = csv.DictWriter(csv_file, fieldnames=columns) if columns else None
     print(f"{args.env_id}: {num_cycles} cycles x {steps_per_cycle} steps, {args.num_envs} envs, nu={args.nu}, "
-          f"run folder {run_dir}", file=sys.stderr)
-    bar = tqdm(total=num_cycles * steps_per_cycle, unit="step", disable=not sys.stderr.isatty(), dynamic_ncols=True)
-    start, global_step, last_eval = time.time(), 0, {}
+          f"run folder {run_dir}" + (f", resumed at step {global_step}" if checkpoint else ""), file=sys.stderr)
+    bar = tqdm(total=num_cycles * steps_per_cycle, initial=global_step, unit="step",
+               disable=not sys.stderr.isatty(), dynamic_ncols=True)
+    interrupts = Interrupts()
+    start = time.time() - elapsed
+    try:
+        for cycle in range(start_cycle, num_cycles):
+            epoch = cycle // args.cycles_per_epoch
+            nu = nu_at(epoch, args)
+            t0 = time.time()
+            norm = norm_params(obs_stats, goal_stats)
+            ep = run_episodes(envs, make_policy(actor, norm, rng, envs.single_action_space, args.strong_exploration), E, T)
+            global_step += steps_per_cycle
+            t_rollout = time.time() - t0
 
-    for cycle in range(num_cycles):
-        epoch = cycle // args.cycles_per_epoch
-        nu = nu_at(epoch, args)
-        t0 = time.time()
-        norm = norm_params(obs_stats, goal_stats)
-        ep = run_episodes(envs, make_policy(actor, norm, rng, envs.single_action_space, args.strong_exploration), E, T)
-        global_step += steps_per_cycle
-        t_rollout = time.time() - t0
+            buf.add(ep.obs, ep.ag, np.repeat(ep.goal[:, None], T, 1), ep.action_exec, ep.reward)  # Alg. 2 line 9
+            # Appendix A.4: update the normaliser once per cycle from this cycle's states and HER-sampled goals.
+            slots = (buf.ptr - E + np.arange(E)) % buf.capacity
+            fresh = her_sample(buf, rng.choice(slots, steps_per_cycle), rng.integers(0, T, steps_per_cycle), rng,
+                               future_p, compute_reward)
+            obs_stats, goal_stats = stats_update(obs_stats, ep.obs), stats_update(goal_stats, fresh.goal)
+            norm = norm_params(obs_stats, goal_stats)
 
-        buf.add(ep.obs, ep.ag, np.repeat(ep.goal[:, None], T, 1), ep.action_exec, ep.reward)  # Alg. 2 line 9
-        # Appendix A.4: update the normaliser once per cycle from this cycle's states and HER-sampled goals.
-        slots = (buf.ptr - E + np.arange(E)) % buf.capacity
-        fresh = her_sample(buf, rng.choice(slots, steps_per_cycle), rng.integers(0, T, steps_per_cycle), rng,
-                           future_p, compute_reward)
-        obs_stats, goal_stats = stats_update(obs_stats, ep.obs), stats_update(goal_stats, fresh.goal)
-        norm = norm_params(obs_stats, goal_stats)
+            t0 = time.time()
+            batches = sample_batches(buf, rng, args.critic_iters, args.batch_size, future_p, compute_reward)
+            critic, critic_target, q_state, qf_loss = critic_phase(critic, critic_target, q_state, actor, norm, batches,
+                                                                   args.gamma, args.polyak, args.clip_target, q_opt)
+            qf_loss = float(qf_loss)
+            t_critic = time.time() - t0
 
-        t0 = time.time()
-        batches = sample_batches(buf, rng, args.critic_iters, args.batch_size, future_p, compute_reward)
-        critic, critic_target, q_state, qf_loss = critic_phase(critic, critic_target, q_state, actor, norm, batches,
-                                                               args.gamma, args.polyak, args.clip_target, q_opt)
-        qf_loss = float(qf_loss)
-        t_critic = time.time() - t0
+            t0 = time.time()
+            adv, ret, _ = advantages(value, norm, ep.obs, ep.goal, ep.reward, args.gamma, args.gae_lambda)
+            obs_flat, goal_flat = ep.obs[:, :-1].reshape(E * T, od), np.repeat(ep.goal, T, 0)
+            data = OnPolicyBatch(obs_flat, goal_flat, ep.action.reshape(E * T, ad), adv.T.reshape(-1))
+            qb = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, compute_reward, args.eta == "recent")
+            nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
+            actor, pi_state, pstats = policy_phase(actor, pi_state, critic, norm, data, qb.obs, qb.goal, nu_j, nu_j,
+                                                   args.clip_coef, args.target_kl, pi_opt)  # Alg. 2 line 18: b = nu
+            pstats = {k: float(v) for k, v in pstats.items()}
+            t_policy = time.time() - t0
 
-        t0 = time.time()
-        adv, ret, _ = advantages(value, norm, ep.obs, ep.goal, ep.reward, args.gamma, args.gae_lambda)
-        obs_flat, goal_flat = ep.obs[:, :-1].reshape(E * T, od), np.repeat(ep.goal, T, 0)
-        data = OnPolicyBatch(obs_flat, goal_flat, ep.action.reshape(E * T, ad), adv.T.reshape(-1))
-        qb = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, compute_reward, args.eta == "recent")
-        nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
-        actor, pi_state, pstats = policy_phase(actor, pi_state, critic, norm, data, qb.obs, qb.goal, nu_j, nu_j,
-                                               args.clip_coef, args.target_kl, pi_opt)  # Alg. 2 line 18: b = nu
-        pstats = {k: float(v) for k, v in pstats.items()}
-        t_policy = time.time() - t0
+            t0 = time.time()
+            value, v_state, v_loss = value_phase(value, v_state, norm, obs_flat, goal_flat, ret.T.reshape(-1),
+                                                 args.v_iters, v_opt)
+            v_loss = float(v_loss)
+            t_value = time.time() - t0
 
-        t0 = time.time()
-        value, v_state, v_loss = value_phase(value, v_state, norm, obs_flat, goal_flat, ret.T.reshape(-1),
-                                             args.v_iters, v_opt)
-        v_loss = float(v_loss)
-        t_value = time.time() - t0
+            # A NaN or inf stops the run before it is logged or checkpointed: the last checkpoint stays good.
+            bad = first_nonfinite({"observations": ep.obs, "achieved goals": ep.ag, "critic loss": qf_loss,
+                                   "policy loss": pstats["policy_loss"], "value loss": v_loss,
+                                   "critic parameters": critic, "policy parameters": actor, "value parameters": value})
+            if bad:
+                kept = f"the last good checkpoint is {ckpt_path} (step {ckpt_step})" if ckpt_step else "no checkpoint was written"
+                raise Stopped(f"error: NaN or inf in the {bad} at step {global_step} (cycle {cycle}); "
+                              f"stopped, nothing saved from this cycle; {kept}", 1)
 
-        is_eval = (cycle + 1) % args.cycles_per_epoch == 0 or cycle == num_cycles - 1
-        if is_eval:
-            last_eval = evaluate(envs, actor, norm, args.n_eval_episodes, T)
-        sps = global_step / (time.time() - start)
-        row = {"global_step": global_step, "epoch": epoch, "cycle": cycle, "wall_time": round(time.time() - start, 3),
-               "charts/nu": nu, "charts/episodic_return": float(ep.reward.sum(1).mean()),
-               "charts/success_rate": float(ep.success.mean()), "charts/success_rate_any": float(ep.success_any.mean()),
-               "eval/success_rate": last_eval["success_rate"] if is_eval else "",
-               "eval/success_rate_any": last_eval["success_rate_any"] if is_eval else "",
-               "eval/episodic_return": last_eval["episodic_return"] if is_eval else "",
-               "losses/qf_loss": qf_loss, "losses/value_loss": v_loss,
-               **{f"losses/{k}": v for k, v in pstats.items()},
-               "charts/policy_std": float(np.exp(np.asarray(actor.log_std)).mean()), "charts/SPS": int(sps),
-               "time/rollout": t_rollout, "time/critic": t_critic, "time/policy": t_policy, "time/value": t_value}
-        for k, v in row.items():
-            if k not in ("global_step", "epoch", "cycle", "wall_time") and v != "":
-                writer.add_scalar(k, v, global_step)
-        if csv_writer is None:
-            csv_writer = csv.DictWriter(csv_file, fieldnames=list(row))
-            csv_writer.writeheader()
-        csv_writer.writerow(row)
-        csv_file.flush()
-        bar.update(steps_per_cycle)
-        bar.set_postfix(dict(SPS=int(sps), success=f"{row['charts/success_rate']:.2f}",
-                             eval=f"{last_eval.get('success_rate', float('nan')):.2f}", nu=nu))
-        if not bar.disable:
-            continue
-        if is_eval:
-            print(f"epoch {epoch} step {global_step}: eval/success_rate={last_eval['success_rate']:.3f} "
-                  f"charts/success_rate={row['charts/success_rate']:.3f} SPS={int(sps)}", file=sys.stderr)
+            is_eval = (cycle + 1) % args.cycles_per_epoch == 0 or cycle == num_cycles - 1
+            if is_eval:
+                frames = [] if args.capture_video else None
+                last_eval = evaluate(envs, actor, norm, args.n_eval_episodes, T, frames)
+                if frames:
+                    os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
+                    write_video(os.path.join(run_dir, "videos", f"eval_{global_step:09d}.mp4"), frames,
+                                envs.metadata.get("render_fps", 25))
+            sps = global_step / (time.time() - start)
+            row = {"global_step": global_step, "epoch": epoch, "cycle": cycle, "wall_time": round(time.time() - start, 3),
+                   "charts/nu": nu, "charts/episodic_return": float(ep.reward.sum(1).mean()),
+                   "charts/success_rate": float(ep.success.mean()), "charts/success_rate_any": float(ep.success_any.mean()),
+                   "eval/success_rate": last_eval["success_rate"] if is_eval else "",
+                   "eval/success_rate_any": last_eval["success_rate_any"] if is_eval else "",
+                   "eval/episodic_return": last_eval["episodic_return"] if is_eval else "",
+                   "losses/qf_loss": qf_loss, "losses/value_loss": v_loss,
+                   **{f"losses/{k}": v for k, v in pstats.items()},
+                   "charts/policy_std": float(np.exp(np.asarray(actor.log_std)).mean()), "charts/SPS": int(sps),
+                   "time/rollout": t_rollout, "time/critic": t_critic, "time/policy": t_policy, "time/value": t_value}
+            for k, v in row.items():
+                if k not in ("global_step", "epoch", "cycle", "wall_time") and v != "":
+                    writer.add_scalar(k, v, global_step)
+            if csv_writer is None:
+                csv_writer = csv.DictWriter(csv_file, fieldnames=list(row))
+                csv_writer.writeheader()
+            csv_writer.writerow(row)
+            csv_file.flush()
+            bar.update(steps_per_cycle)
+            bar.set_postfix(dict(SPS=int(sps), success=f"{row['charts/success_rate']:.2f}",
+                                 eval=f"{last_eval.get('success_rate', float('nan')):.2f}", nu=nu))
+            if bar.disable and is_eval:
+                print(f"epoch {epoch} step {global_step}: eval/success_rate={last_eval['success_rate']:.3f} "
+                      f"charts/success_rate={row['charts/success_rate']:.3f} SPS={int(sps)}", file=sys.stderr)
 
-    bar.close()
-    if args.save_model:
-        save_model(os.path.join(run_dir, "model.eqx"), actor, critic, obs_stats, goal_stats)
-        print(f"model saved to {os.path.join(run_dir, 'model.eqx')}", file=sys.stderr)
-    writer.close()
-    csv_file.close()
-    envs.close()
+            last = cycle == num_cycles - 1
+            every = args.checkpoint_every * args.cycles_per_epoch
+            if interrupts.signum or (every and ((cycle + 1) % every == 0 or last)):
+                learner = (actor, critic, critic_target, value, pi_state, q_state, v_state, obs_stats, goal_stats)
+                header = dict(config=asdict(args), global_step=global_step, cycle=cycle + 1,
+                              elapsed=time.time() - start, last_eval={k: float(v) for k, v in last_eval.items()},
+                              rng=rng.bit_generator.state)
+                save_checkpoint(ckpt_path, header, learner, buf, dict(train=envs.get_attr("state")))
+                ckpt_step = global_step
+                if args.keep_checkpoints:
+                    os.makedirs(os.path.join(run_dir, "models"), exist_ok=True)
+                    save_model(os.path.join(run_dir, "models", f"model_{global_step:09d}.eqx"), actor, critic,
+                               obs_stats, goal_stats)
+            if interrupts.signum and not last:
+                name = signal.Signals(interrupts.signum).name
+                raise Stopped(f"{name} at step {global_step} (cycle {cycle}): checkpoint written; "
+                              f"resume with: python {SCRIPT} --resume {run_dir}", 128 + interrupts.signum)
+
+        if args.save_model:
+            save_model(os.path.join(run_dir, "model.eqx"), actor, critic, obs_stats, goal_stats)
+            print(f"model saved to {os.path.join(run_dir, 'model.eqx')}", file=sys.stderr)
+    finally:
+        interrupts.restore()
+        bar.close()
+        writer.close()
+        csv_file.close()
+        envs.close()
+        if args.track:
+            wandb.finish()
     return run_dir
 
 
@@ -740,10 +1019,17 @@ def parse_args(argv=None) -> Args:
 def main(argv=None):
     args = parse_args(argv)
     try:
-        return evaluate_saved(args) if args.eval_model else train(resolve_args(args))
+        if args.eval_model:
+            return evaluate_saved(args)
+        if args.resume:
+            return train(*load_run(args, sys.argv[1:] if argv is None else argv))
+        return train(resolve_args(args))
     except UsageError as e:
         print(f"{SCRIPT}: error: {e}", file=sys.stderr)
         sys.exit(2)
+    except Stopped as e:
+        print(f"{SCRIPT}: {e}", file=sys.stderr)
+        sys.exit(e.code)
 
 
 if __name__ == "__main__":
