@@ -137,11 +137,14 @@ def resolve_env_id(env_id: str) -> str:
         env_id = new
     if env_id.startswith(("Fetch", "HandManipulate", "HandReach")):
         raise UsageError(f"{env_id} is a goal task; use ppgi_her.py for goal tasks (hindsight PPGI)")
+    module = env_id.split(":")[0] + ":" if ":" in env_id else ""  # gymnasium's "module:Env-v0": your own env
     try:
-        spec = gym.spec(env_id)
-        env = gym.make(env_id)
+        env = gym.make(env_id)  # imports `module`, which registers the env
+        spec = gym.spec(env_id[len(module):])
     except gym.error.Error as e:
         raise UsageError(f"unknown env id {env_id!r}: {e}") from None
+    except ImportError as e:
+        raise UsageError(f"cannot import the module of {env_id!r}: {e}") from None
     flat = isinstance(env.observation_space, gym.spaces.Box) and len(env.observation_space.shape) == 1
     continuous = isinstance(env.action_space, gym.spaces.Box)
     env.close()
@@ -149,7 +152,7 @@ def resolve_env_id(env_id: str) -> str:
         raise UsageError(f"{env_id} has dict (goal) observations; use ppgi_her.py for goal tasks")
     if not (flat and continuous):
         raise UsageError(f"{env_id} needs a flat Box observation and a Box action space")
-    return spec.id
+    return module + spec.id  # the module stays: a resumed run or --eval-model imports it again
 
 
 class Resumable(gym.Wrapper):
@@ -654,6 +657,9 @@ def load_run(args: Args, argv):
     if not os.path.isdir(run_dir):
         raise UsageError(f"no run folder {run_dir}")
     cfg = read_config(run_dir)
+    missing = [f.name for f in fields(Args) if f.name not in cfg]
+    if missing:
+        raise UsageError(f"{run_dir}/config.json has no {missing[0]}: it was written by another version of {SCRIPT}")
     path = os.path.join(run_dir, CHECKPOINT)
     if not os.path.isfile(path):
         raise UsageError(f"no checkpoint in {run_dir}: nothing to resume (see --checkpoint-every)")
@@ -696,6 +702,12 @@ def truncate_progress(path, step):
     return rows[0]
 
 
+def save_json(path, obj):
+    with open(f"{path}.tmp", "w") as f:
+        json.dump({k: v.item() if isinstance(v, np.generic) else v for k, v in obj.items()}, f, indent=2)
+    os.replace(f"{path}.tmp", path)
+
+
 def write_video(path, frames, fps):
     import imageio  # noqa: PLC0415 - only --capture-video writes videos
     tmp = f"{path}.tmp.mp4"
@@ -709,7 +721,7 @@ def read_config(run_dir) -> dict:
     try:
         with open(path) as f:
             cfg = json.load(f)
-        if cfg["script"] == SCRIPT and all(f.name in cfg for f in fields(Args)):
+        if cfg["script"] == SCRIPT and "env_id" in cfg:
             return cfg
     except (OSError, ValueError, KeyError, TypeError):
         pass
@@ -724,6 +736,12 @@ def evaluate_saved(args: Args):
     check_positive(args, ("n_eval_episodes", "num_envs"))
     folder = os.path.dirname(os.path.abspath(path))  # the run folder, or its models/ (--keep-checkpoints)
     cfg = read_config(os.path.dirname(folder) if os.path.basename(folder) == "models" else folder)
+    try:  # the evaluation written at save time (model.json), if it used the same seed and episodes
+        with open(path[:-4] + ".json") as f:
+            saved = json.load(f)
+        saved = saved if (saved["seed"], saved["n_eval_episodes"]) == (args.seed, args.n_eval_episodes) else {}
+    except (OSError, ValueError, KeyError, TypeError):
+        saved = {}
     env_id = cfg["env_id"]
     env = gym.make(resolve_env_id(env_id))
     env.reset(seed=args.seed)
@@ -736,7 +754,8 @@ def evaluate_saved(args: Args):
     res = evaluate(env, actor, args.n_eval_episodes)
     env.close()
     print(f"{env_id} {path}: episodic_return={res['episodic_return']:.2f} "
-          f"episodic_length={res['episodic_length']:.1f} over {args.n_eval_episodes} episodes")
+          f"episodic_length={res['episodic_length']:.1f} over {args.n_eval_episodes} episodes"
+          + (f" (at save time, same seeds: episodic_return={saved['episodic_return']:.2f})" if saved else ""))
     return res
 
 
@@ -747,7 +766,8 @@ def train(args: Args, run_dir=None, checkpoint=None):
     S = args.steps_per_epoch // args.num_envs  # vector steps per epoch
     num_epochs = args.total_timesteps // args.steps_per_epoch
     if run_dir is None:
-        run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        run_name = f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"  # no module: prefix
+        run_dir = os.path.join("runs", run_name)
         try:
             os.makedirs(run_dir)
             with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -905,8 +925,12 @@ def train(args: Args, run_dir=None, checkpoint=None):
                               f"resume with: python {SCRIPT} --resume {run_dir}", 128 + interrupts.signum)
 
         if args.save_model:
-            save_model(os.path.join(run_dir, "model.eqx"), actor, critic)
-            print(f"model saved to {os.path.join(run_dir, 'model.eqx')}", file=sys.stderr)
+            path = os.path.join(run_dir, "model.eqx")
+            save_model(path, actor, critic)
+            eval_env.reset(seed=args.seed)  # the evaluation that --eval-model repeats, to the bit, in a fresh process
+            save_json(path[:-4] + ".json", dict(seed=args.seed, n_eval_episodes=args.n_eval_episodes)
+                      | evaluate(eval_env, actor, args.n_eval_episodes))
+            print(f"model saved to {path}", file=sys.stderr)
     finally:
         interrupts.restore()
         bar.close()

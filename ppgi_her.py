@@ -735,6 +735,9 @@ def load_run(args: Args, argv):
     if not os.path.isdir(run_dir):
         raise UsageError(f"no run folder {run_dir}")
     cfg = read_config(run_dir)
+    missing = [f.name for f in fields(Args) if f.name not in cfg]
+    if missing:
+        raise UsageError(f"{run_dir}/config.json has no {missing[0]}: it was written by another version of {SCRIPT}")
     path = os.path.join(run_dir, CHECKPOINT)
     if not os.path.isfile(path):
         raise UsageError(f"no checkpoint in {run_dir}: nothing to resume (see --checkpoint-every)")
@@ -778,6 +781,12 @@ def truncate_progress(path, step):
     return rows[0]
 
 
+def save_json(path, obj):
+    with open(f"{path}.tmp", "w") as f:
+        json.dump({k: v.item() if isinstance(v, np.generic) else v for k, v in obj.items()}, f, indent=2)
+    os.replace(f"{path}.tmp", path)
+
+
 def write_video(path, frames, fps):
     import imageio  # noqa: PLC0415 - only --capture-video writes videos
     tmp = f"{path}.tmp.mp4"
@@ -791,7 +800,7 @@ def read_config(run_dir) -> dict:
     try:
         with open(path) as f:
             cfg = json.load(f)
-        if cfg["script"] == SCRIPT and all(f.name in cfg for f in fields(Args)):
+        if cfg["script"] == SCRIPT and "env_id" in cfg:
             return cfg
     except (OSError, ValueError, KeyError, TypeError):
         pass
@@ -806,8 +815,14 @@ def evaluate_saved(args: Args):
     check_positive(args, ("n_eval_episodes", "num_envs"))
     folder = os.path.dirname(os.path.abspath(path))  # the run folder, or its models/ (--keep-checkpoints)
     cfg = read_config(os.path.dirname(folder) if os.path.basename(folder) == "models" else folder)
+    try:  # the evaluation written at save time (model.json), if it used the same seed and episodes
+        with open(path[:-4] + ".json") as f:
+            saved = json.load(f)
+        saved = saved if (saved["seed"], saved["n_eval_episodes"]) == (args.seed, args.n_eval_episodes) else {}
+    except (OSError, ValueError, KeyError, TypeError):
+        saved = {}
     env_id = resolve_env_id(cfg["env_id"])
-    num_envs = args.num_envs or math.gcd(args.n_eval_episodes, os.cpu_count() or 1)
+    num_envs = args.num_envs or saved.get("num_envs") or math.gcd(args.n_eval_episodes, os.cpu_count() or 1)
     envs = make_vector_env(env_id, num_envs, args.seed)
     sp = envs.single_observation_space
     od, gd, ad = sp["observation"].shape[0], sp["desired_goal"].shape[0], envs.single_action_space.shape[0]
@@ -820,7 +835,9 @@ def evaluate_saved(args: Args):
     res = evaluate(envs, actor, norm_params(obs_stats, goal_stats), args.n_eval_episodes, gym.spec(env_id).max_episode_steps)
     envs.close()
     print(f"{env_id} {path}: success_rate={res['success_rate']:.3f} success_rate_any={res['success_rate_any']:.3f} "
-          f"episodic_return={res['episodic_return']:.2f} over {args.n_eval_episodes} episodes")
+          f"episodic_return={res['episodic_return']:.2f} over {args.n_eval_episodes} episodes"
+          + (f" (at save time, same seeds: success_rate={saved['success_rate']:.3f} "
+             f"episodic_return={saved['episodic_return']:.2f})" if saved and saved["num_envs"] == num_envs else ""))
     return res
 
 
@@ -832,7 +849,8 @@ def train(args: Args, run_dir=None, checkpoint=None):
     steps_per_cycle = E * T
     num_cycles = args.total_timesteps // steps_per_cycle
     if run_dir is None:
-        run_dir = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        run_name = f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"  # no module: prefix
+        run_dir = os.path.join("runs", run_name)
         try:
             os.makedirs(run_dir)
             with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -989,8 +1007,12 @@ def train(args: Args, run_dir=None, checkpoint=None):
                               f"resume with: python {SCRIPT} --resume {run_dir}", 128 + interrupts.signum)
 
         if args.save_model:
-            save_model(os.path.join(run_dir, "model.eqx"), actor, critic, obs_stats, goal_stats)
-            print(f"model saved to {os.path.join(run_dir, 'model.eqx')}", file=sys.stderr)
+            path = os.path.join(run_dir, "model.eqx")
+            save_model(path, actor, critic, obs_stats, goal_stats)
+            envs.reset(seed=args.seed)  # the evaluation that --eval-model repeats, to the bit, in a fresh process
+            save_json(path[:-4] + ".json", dict(seed=args.seed, num_envs=args.num_envs, n_eval_episodes=args.n_eval_episodes)
+                      | evaluate(envs, actor, norm_params(obs_stats, goal_stats), args.n_eval_episodes, T))
+            print(f"model saved to {path}", file=sys.stderr)
     finally:
         interrupts.restore()
         bar.close()

@@ -1,0 +1,341 @@
+"""Issue 6: runs that can be repeated, resumed and trusted. Checkpoints resume bit for bit after SIGINT,
+SIGTERM or SIGKILL; NaN/inf stops a run and keeps the last good checkpoint; a saved model acts and evaluates
+the same in a fresh process; videos, W&B and the buffer's size; and the table of bad input around runs."""
+import csv
+import glob
+import hashlib
+import importlib.util
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, TINY, run_script
+
+SCRIPTS = ["ppgi_her.py", "ppgi.py", "ppgi_cv.py"]
+LONG = {  # long enough that a signal sent after the second logged row lands mid-run
+    "ppgi_her.py": [*TINY["ppgi_her.py"], "--total-timesteps", "1500"],
+    "ppgi.py": [*TINY["ppgi.py"], "--total-timesteps", "4000"],
+}
+LONG["ppgi_cv.py"] = LONG["ppgi.py"]
+TIME_COLUMNS = ("wall_time", "charts/SPS")
+
+
+def rows(run_dir):
+    with open(os.path.join(run_dir, "progress.csv"), newline="") as f:
+        return [{k: v for k, v in r.items() if k not in TIME_COLUMNS and not k.startswith("time/")}
+                for r in csv.DictReader(f)]
+
+
+def only_run(cwd):
+    (d,) = glob.glob(os.path.join(cwd, "runs", "*"))
+    return d
+
+
+def start(script, args, cwd):
+    """The script in its own process group, as a terminal would run it (Ctrl-C reaches the group)."""
+    return subprocess.Popen([sys.executable, os.path.join(ROOT, script), *args], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def wait_for_rows(cwd, n, proc, timeout=300):
+    t = time.time()
+    while time.time() - t < timeout:
+        found = glob.glob(os.path.join(cwd, "runs", "*", "progress.csv"))
+        if found and sum(1 for _ in open(found[0])) > n:
+            return
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    raise AssertionError("no progress")
+
+
+def uninterrupted(script, tmp_path, extra=()):
+    cwd = tmp_path / "full"
+    cwd.mkdir()
+    p = run_script(script, [*LONG[script], *extra], cwd)
+    assert p.returncode == 0, p.stderr
+    return rows(only_run(cwd))
+
+
+@pytest.mark.parametrize("script,sig", [("ppgi_her.py", signal.SIGINT), ("ppgi.py", signal.SIGTERM),
+                                        ("ppgi_cv.py", signal.SIGINT)])
+def test_interrupt_writes_a_checkpoint_and_resume_continues_the_curve_bit_for_bit(tmp_path, script, sig):
+    expected = uninterrupted(script, tmp_path, ["--checkpoint-every", "0"])
+    cwd = tmp_path / "cut"
+    cwd.mkdir()
+    proc = start(script, [*LONG[script], "--checkpoint-every", "0"], cwd)
+    wait_for_rows(cwd, 2, proc)
+    os.killpg(proc.pid, sig)  # the whole group, env processes included, as Ctrl-C or a scheduler does
+    _, err = proc.communicate(timeout=120)
+    run_dir = only_run(cwd)
+    assert proc.returncode == 128 + sig, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"{script}: {signal.Signals(sig).name} at step ") and \
+        last.endswith(f"resume with: python {script} --resume {os.path.relpath(run_dir, cwd)}"), err
+    assert os.path.isfile(os.path.join(run_dir, "checkpoint.ckpt"))
+    assert 2 <= len(rows(run_dir)) < len(expected)
+
+    p = run_script(script, ["--resume", os.path.relpath(run_dir, cwd)], cwd)
+    assert p.returncode == 0, p.stderr
+    assert "resumed at step" in p.stderr
+    assert rows(run_dir) == expected  # model, optimisers, buffer, normaliser, RNGs, envs mid-episode: all restored
+    assert not glob.glob(os.path.join(run_dir, "*.tmp"))
+
+
+@pytest.mark.parametrize("script", ["ppgi_her.py", "ppgi.py"])
+def test_sigkill_at_any_moment_leaves_a_checkpoint_that_resumes_to_the_same_curve(tmp_path, script):
+    """SIGKILL gives no chance to clean up: the periodic checkpoint (written beside, then renamed) survives
+    whole, and rows logged after it are redone identically."""
+    expected = uninterrupted(script, tmp_path, ["--checkpoint-every", "1"])
+    cwd = tmp_path / "killed"
+    cwd.mkdir()
+    proc = start(script, [*LONG[script], "--checkpoint-every", "1"], cwd)
+    wait_for_rows(cwd, 3, proc)
+    time.sleep(0.37)  # some moment, possibly mid-write
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.communicate()
+    run_dir = only_run(cwd)
+    p = run_script(script, ["--resume", os.path.relpath(run_dir, cwd)], cwd)
+    assert p.returncode == 0, p.stderr
+    assert rows(run_dir) == expected
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_periodic_checkpoints_keep_models_that_evaluate_and_a_finished_run_does_not_resume(run, tmp_path, script):
+    p = run(script, *TINY[script], "--checkpoint-every", "1", "--keep-checkpoints")
+    assert p.returncode == 0, p.stderr
+    run_dir = only_run(tmp_path)
+    models = sorted(os.listdir(os.path.join(run_dir, "models")))
+    # every epoch (FetchPush: 2 cycles of 100 steps) and the end
+    expected = [200, 300] if script == "ppgi_her.py" else [200, 400, 600]
+    assert models == [f"model_{s:09d}.eqx" for s in expected]
+    steps = [int(r["global_step"]) for r in rows(run_dir)]
+    p = run(script, "--eval-model", os.path.join(run_dir, "models", models[0]), "--n-eval-episodes", "1")
+    assert p.returncode == 0, p.stderr
+    p = run(script, "--resume", os.path.relpath(run_dir, tmp_path))
+    assert p.returncode == 2 and p.stderr.strip() == \
+        f"{script}: error: {os.path.relpath(run_dir, tmp_path)} has finished ({steps[-1]} steps); nothing to resume"
+
+
+def test_nan_in_an_observation_stops_the_run_naming_it_and_keeps_the_last_good_checkpoint(run, tmp_path):
+    args = ["--env-id", "nan_env:NaNHopper-v0", "--total-timesteps", "4000", "--steps-per-epoch", "400",
+            "--num-envs", "2", "--critic-iters", "20", "--pi-iters", "3", "--v-iters", "3",
+            "--policy-batch-size", "64", "--n-eval-episodes", "1", "--checkpoint-every", "1"]
+    p = run("ppgi.py", *args, env={"PYTHONPATH": os.path.join(ROOT, "tests")})
+    run_dir = os.path.relpath(only_run(tmp_path), tmp_path)
+    assert p.returncode == 1
+    assert p.stderr.strip().splitlines()[-1] == (
+        "ppgi.py: error: NaN or inf in the observations at step 800 (epoch 1); stopped, nothing saved from this "
+        f"epoch; the last good checkpoint is {run_dir}/checkpoint.ckpt (step 400)")
+    assert [r["global_step"] for r in rows(tmp_path / run_dir)] == ["400"]  # the bad epoch is not logged
+    assert json.loads(open(tmp_path / run_dir / "checkpoint.ckpt", "rb").readline())["global_step"] == 400
+
+
+@pytest.mark.parametrize("script,what", [("ppgi_her.py", "critic loss"), ("ppgi.py", "critic loss"),
+                                         ("ppgi_cv.py", "critic loss")])
+def test_a_diverging_critic_stops_the_run_with_one_line(run, tmp_path, script, what):
+    p = run(script, *TINY[script], "--critic-lr", "1e30")  # Adam moves every weight by ~1e30: inf at once
+    assert p.returncode == 1
+    last = p.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"{script}: error: NaN or inf in the {what} at step ") and \
+        last.endswith("no checkpoint was written"), p.stderr
+    assert not os.path.exists(os.path.join(only_run(tmp_path), "checkpoint.ckpt"))
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_saved_model_acts_and_evaluates_the_same_in_a_fresh_process(run, tmp_path, script):
+    p = run(script, *TINY[script], "--save-model", "--n-eval-episodes", "3")
+    assert p.returncode == 0, p.stderr
+    run_dir = only_run(tmp_path)
+    saved = json.load(open(os.path.join(run_dir, "model.json")))
+    p = run(script, "--eval-model", os.path.join(run_dir, "model.eqx"), "--n-eval-episodes", "3")
+    assert p.returncode == 0, p.stderr
+    out = p.stdout.strip()
+    key = "success_rate" if script == "ppgi_her.py" else "episodic_return"
+    fmt = ".3f" if key == "success_rate" else ".2f"
+    assert f" {key}={saved[key]:{fmt}} " in out.split("(at save time")[0] and "(at save time" in out, out
+
+    # The same actions for the same observations: in this process, and in a fresh one that loads the file.
+    code = f"""
+import sys, json, numpy as np, jax, equinox as eqx
+sys.path.insert(0, {ROOT!r})
+import {script[:-3]} as m
+cfg = json.load(open({os.path.join(run_dir, 'config.json')!r}))
+"""
+    if script == "ppgi_her.py":
+        code += """
+env = m.make_env(cfg["env_id"])()
+o, _ = env.reset(seed=0)
+od, gd, ad = len(o["observation"]), len(o["desired_goal"]), env.action_space.shape[0]
+actor, critic, _ = m.build_models(od, gd, ad, cfg["policy_std"], jax.random.PRNGKey(0))
+actor, critic, s1, s2 = eqx.tree_deserialise_leaves(sys.argv[1], (actor, critic, m.stats_init(od), m.stats_init(gd)))
+x = np.random.default_rng(0).normal(size=(16, od)).astype(np.float32); g = np.random.default_rng(1).normal(size=(16, gd)).astype(np.float32)
+pol = m.make_policy(actor, m.norm_params(s1, s2), None, None, deterministic=True)
+print(pol(x, g).tobytes().hex())
+"""
+    else:
+        code += """
+env = m.make_env(cfg["env_id"])()
+od, ad = env.observation_space.shape[0], env.action_space.shape[0]
+actor, critic, _ = m.build_models(od, ad, 0.0, jax.random.PRNGKey(0))
+actor, critic = eqx.tree_deserialise_leaves(sys.argv[1], (actor, critic))
+x = np.random.default_rng(0).normal(size=(16, od)).astype(np.float32)
+print(m.make_policy(actor, None, deterministic=True)(x).tobytes().hex())
+"""
+    model = os.path.join(run_dir, "model.eqx")
+    a = subprocess.run([sys.executable, "-c", code, model], capture_output=True, text=True, cwd=tmp_path)
+    b = subprocess.run([sys.executable, "-c", code, model], capture_output=True, text=True, cwd=tmp_path)
+    assert a.returncode == 0, a.stderr
+    assert a.stdout == b.stdout and len(a.stdout) > 100
+
+
+@pytest.mark.parametrize("script", ["ppgi_her.py", "ppgi.py"])
+def test_capture_video_writes_an_mp4_per_evaluation_headless(run, tmp_path, script):
+    p = run(script, *TINY[script], "--capture-video")
+    assert p.returncode == 0, p.stderr
+    videos = glob.glob(os.path.join(only_run(tmp_path), "videos", "eval_*.mp4"))
+    evals = [r for r in rows(only_run(tmp_path)) if r["eval/episodic_return"] != ""]
+    assert len(videos) == len(evals) >= 1
+    assert all(os.path.getsize(v) > 1000 for v in videos)
+    import imageio  # noqa: PLC0415
+    frame = imageio.v2.get_reader(videos[0]).get_data(0)
+    assert frame.ndim == 3 and frame.std() > 1  # a picture, not a blank
+
+
+@pytest.mark.parametrize("script", ["ppgi_her.py", "ppgi.py"])
+def test_track_logs_to_weights_and_biases(run, tmp_path, script):
+    """A stand-in `wandb` module records what the script asks of W&B (no network here)."""
+    fake = tmp_path / "fake"
+    fake.mkdir()
+    (fake / "wandb.py").write_text(
+        "import json, os\n"
+        "def init(**kw):\n"
+        "    json.dump(kw, open(os.environ['WANDB_RECORD'], 'w'))\n"
+        "def finish():\n"
+        "    open(os.environ['WANDB_RECORD'] + '.finished', 'w').close()\n")
+    record = tmp_path / "wandb.json"
+    p = run(script, *TINY[script], "--track", env={"PYTHONPATH": str(fake), "WANDB_RECORD": str(record)})
+    assert p.returncode == 0, p.stderr
+    kw = json.load(open(record))
+    assert kw["project"] == "ppgi" and kw["sync_tensorboard"] and kw["name"] == os.path.basename(only_run(tmp_path))
+    assert kw["config"]["seed"] == 1 and os.path.exists(f"{record}.finished")
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_the_replay_buffer_size_is_reported_at_start(run, tmp_path, script):
+    p = run(script, *TINY[script], "--buffer-size", "5000")
+    assert p.returncode == 0, p.stderr
+    line = next(ln for ln in p.stderr.splitlines() if ln.startswith("replay buffer: "))
+    if script == "ppgi_her.py":  # FetchPush: 100 episodes of 50 steps; obs 25, goal 3, action 4
+        assert line == f"replay buffer: {100 * (51 * 25 + 51 * 3 + 50 * 3 + 50 * 4 + 50) * 4 / 2**20:.1f} MiB " \
+                       "for 100 episodes (5000 transitions)"
+    else:  # Hopper: obs 11, action 3: obs, action, reward, next obs, terminated
+        assert line == f"replay buffer: {5000 * (11 + 3 + 1 + 11 + 1) * 4 / 2**20:.1f} MiB for 5000 transitions"
+
+
+# ---------------------------------------------------------------- bad input around runs and checkpoints
+def folder_digest(path):
+    """Every file under `path` and its bytes: what an error must leave untouched."""
+    return {os.path.relpath(f, path): hashlib.sha256(open(f, "rb").read()).hexdigest()
+            for f in glob.glob(os.path.join(path, "**"), recursive=True) if os.path.isfile(f)}
+
+
+def interrupted_run(script, cwd):
+    """A run stopped by SIGINT after two rows: its folder, with a checkpoint to resume."""
+    cwd.mkdir(exist_ok=True)
+    proc = start(script, LONG[script], cwd)
+    wait_for_rows(cwd, 2, proc)
+    os.killpg(proc.pid, signal.SIGINT)
+    proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    return only_run(cwd)
+
+
+@pytest.fixture(scope="module")
+def stopped(tmp_path_factory):
+    """One interrupted run of each script, shared by the table below (which must leave them as they are)."""
+    base = tmp_path_factory.mktemp("stopped")
+    return {s: interrupted_run(s, base / s[:-3]) for s in SCRIPTS}
+
+
+# (what is tried, how it is set up, the message's key part). Every case: exit 2, exactly one stderr line
+# "<script>: error: ...", and every file of every run folder byte for byte as before.
+RESUME_CASES = [
+    ("a run folder that does not exist", "missing", "no run folder"),
+    ("another flag beside --resume", "extra", "--resume continues a run with its own config.json; drop --seed"),
+    ("a folder without config.json", "noconfig", "is missing or is not the config of a"),
+    ("a run with no checkpoint yet", "nockpt", "nothing to resume (see --checkpoint-every)"),
+    ("a truncated checkpoint", "truncated", "it is truncated or not a checkpoint"),
+    ("a checkpoint file of garbage", "garbage", "it is truncated or not a checkpoint"),
+    ("another script's run folder", "otherscript", "is missing or is not the config of a"),
+    ("another script's checkpoint in this run", "otherckpt", "was written by"),
+    ("the checkpoint of a run with another config", "otherconfig", "is another run's checkpoint: its"),
+]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("what,case,message", RESUME_CASES, ids=[c[1] for c in RESUME_CASES])
+def test_bad_resume_gets_one_line_and_loses_nothing(stopped, tmp_path, script, what, case, message):
+    src = stopped[script]
+    work = tmp_path / "runs" / os.path.basename(src)
+    shutil.copytree(src, work)
+    ckpt = work / "checkpoint.ckpt"
+    other = SCRIPTS[(SCRIPTS.index(script) + 1) % 3]
+    args = ["--resume", str(work)]
+    if case == "missing":
+        args = ["--resume", str(tmp_path / "runs" / "nope")]
+    elif case == "extra":
+        args += ["--seed", "3"]
+    elif case == "noconfig":
+        os.remove(work / "config.json")
+    elif case == "nockpt":
+        os.remove(ckpt)
+    elif case == "truncated":
+        data = open(ckpt, "rb").read()
+        open(ckpt, "wb").write(data[: len(data) // 2])
+    elif case == "garbage":
+        open(ckpt, "wb").write(os.urandom(5000))
+    elif case == "otherscript":
+        shutil.rmtree(work)
+        shutil.copytree(stopped[other], work)
+    elif case == "otherckpt":
+        shutil.copy(os.path.join(stopped[other], "checkpoint.ckpt"), ckpt)
+    elif case == "otherconfig":
+        cfg = json.load(open(work / "config.json"))
+        cfg["seed"] = 7
+        json.dump(cfg, open(work / "config.json", "w"))
+    before, before_src = folder_digest(tmp_path / "runs"), folder_digest(src)
+    p = run_script(script, args, tmp_path)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2, p.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") and message in lines[0], p.stderr
+    assert folder_digest(tmp_path / "runs") == before and folder_digest(src) == before_src
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_an_unwritable_run_folder_is_one_line_and_nothing_is_lost(tmp_path, script):
+    (tmp_path / "runs").write_text("a file where the runs folder should be")
+    p = run_script(script, TINY[script], tmp_path)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip() and not ln.startswith("replay buffer")]
+    assert p.returncode == 2 and len(lines) == 1 and "cannot create run folder runs/" in lines[0], p.stderr
+    assert (tmp_path / "runs").read_text() == "a file where the runs folder should be"
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("args,message", [
+    (["--checkpoint-every", "-1"], "--checkpoint-every must be >= 0, got -1"),
+    (["--track"], "--track needs Weights & Biases: pip install wandb"),
+])
+def test_bad_reliability_flags_get_one_line(run, tmp_path, script, args, message):
+    if "--track" in args and importlib.util.find_spec("wandb"):
+        pytest.skip("wandb is installed here")
+    p = run(script, *TINY[script], *args)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and lines == [f"{script}: error: {message}"], p.stderr
+    assert not os.path.exists(tmp_path / "runs")
