@@ -19,6 +19,7 @@ import re
 import signal
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass, fields
 from typing import Literal, NamedTuple, Optional
 
@@ -502,22 +503,34 @@ def resolve_args(args: Args) -> Args:
     return Args(**asdict(args) | dict(env_id=env_id, num_envs=num_envs))
 
 
+def render_check(env_id, conn):
+    """Render one frame and load the mp4 encoder; sends "" or the error. Runs in a child process: an EGL
+    context made in the main process would hang the env processes forked after it."""
+    try:
+        env = make_env(env_id, render=True)()
+        env.reset(seed=0)
+        env.render()
+        env.close()
+        import imageio_ffmpeg  # noqa: F401, PLC0415 - writes the mp4 files
+        conn.send("")
+    except Exception as e:
+        conn.send(f"{type(e).__name__}: {e}".splitlines()[0])
+
+
 def check_extras(args, env_id):
     """--capture-video and --track need more than training does: check them before anything is written."""
     if args.capture_video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL (a GPU, or Mesa's CPU renderer); or osmesa
-        env = None
-        try:
-            env = make_env(env_id, render=True)()
-            env.reset(seed=0)
-            env.render()
-            import imageio_ffmpeg  # noqa: F401, PLC0415 - writes the mp4 files
-        except Exception as e:
+        import multiprocessing  # noqa: PLC0415
+        ctx = multiprocessing.get_context("fork")
+        ours, theirs = ctx.Pipe()
+        proc = ctx.Process(target=render_check, args=(env_id, theirs))
+        proc.start()
+        proc.join()
+        err = ours.recv() if ours.poll() else f"the check died with exit code {proc.exitcode}"
+        if err:
             raise UsageError(f"--capture-video cannot render or encode (MUJOCO_GL={os.environ['MUJOCO_GL']}): "
-                             f"{type(e).__name__}: {e}".splitlines()[0] + "; README: Videos") from None
-        finally:
-            if env is not None:
-                env.close()
+                             f"{err}; README: Videos")
     if args.track:
         import importlib.util  # noqa: PLC0415
         if importlib.util.find_spec("wandb") is None:
@@ -691,7 +704,9 @@ def save_json(path, obj):
 def write_video(path, frames, fps):
     import imageio  # noqa: PLC0415 - only --capture-video writes videos
     tmp = f"{path}.tmp.mp4"
-    imageio.mimwrite(tmp, frames, fps=fps)
+    with warnings.catch_warnings():  # ffmpeg starts by fork + exec, which JAX's fork warning cannot tell apart
+        warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+        imageio.mimwrite(tmp, frames, fps=fps)
     os.replace(tmp, path)
 
 

@@ -1,0 +1,573 @@
+"""Sweeps that reproduce the thesis' experiments (Sec. 6), with resumable runs, a results CSV and a plot.
+
+An experiment is data (EXPERIMENTS below): named runs (a script and its flags), the panels of the thesis
+figure they go into, and two budgets: `small` (fits this 2-core machine) and `full` (the thesis' epochs and
+seeds, for a cluster). Each run is the plain script with flags, run as a subprocess in its own folder; the
+runs go through submitit (its local executor here, Slurm on a cluster).
+
+    python benchmarks/sweep.py fig8 --budget small                  # Fig. 8a/8b, FetchReach-v4
+    python benchmarks/sweep.py fig5 fig6 --budget small             # Fig. 5a, Fig. 6, HalfCheetah-v5
+    python benchmarks/sweep.py fig12 --budget small                 # Fig. 12b / 11b, FetchPush-v4
+    python benchmarks/sweep.py fig10 --budget small                 # models for Fig. 10 (then gripper_paths.py)
+    python benchmarks/sweep.py fig8 --budget full --cluster slurm --partition gpu --timeout-min 2880
+    python benchmarks/sweep.py fig8 --budget small --collect-only   # re-collect the CSV and re-plot
+    python benchmarks/sweep.py --list                               # every experiment, its runs and budgets
+
+Layout under --results-dir (default benchmarks/results/):
+    runs/<budget>/<script>__<env>__<hash>__s<seed>/   one run: command.txt, log.txt and the script's runs/...
+                                                    (shared by all experiments: the same command and seed
+                                                    is one run, e.g. nu = 0.2 of Fig. 5a is Fig. 6's "no CV")
+    submitit/<budget>/                              submitit's job files
+    <experiment>_<budget>.csv                       one row per run and eval point
+    <experiment>_<budget>_summary.csv               per curve: final, best, first step over a threshold
+    <experiment>_<budget>.png                       mean across seeds with a 95% bootstrap band, one panel
+                                                    per thesis figure
+
+Resuming: a run whose progress.csv ends at its budget (and has model.eqx if it was asked to save one) is
+kept and skipped; any other run folder (killed, failed, another budget) is deleted and the run is rerun,
+unless its script is still alive on this machine (a killed sweep whose local job lives on: left alone).
+A failed run is reported with the last line of its log.txt and the sweep exits 1.
+"""
+import argparse
+import csv
+import glob
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "benchmarks", "results")
+
+
+class UsageError(Exception):
+    """Bad input: one line on stderr, exit code 2."""
+
+
+# ---------------------------------------------------------------- experiments as data
+@dataclass
+class Budget:
+    seeds: tuple
+    flags: dict            # flags shared by every run of the experiment at this budget (--total-timesteps among them)
+    note: str = ""         # how it deviates from the thesis, printed by --list
+
+
+@dataclass
+class Experiment:
+    title: str
+    env_id: str
+    metric: str                    # the progress.csv column plotted (an eval column)
+    runs: dict                     # label -> (script, {flag: value}); value None is a bare switch
+    panels: dict                   # panel title -> labels drawn in it
+    budgets: dict                  # "small" / "full" -> Budget
+    threshold: float = None        # summary: first step where a seed's metric reaches it
+    per_run: dict = field(default_factory=dict)  # label -> {budget: {flag: value}} overrides (e.g. a run's length)
+    only: dict = field(default_factory=dict)     # label -> the budgets it runs at (default: all)
+
+
+# FetchReach: the thesis' cycle is 50 episodes and 10 cycles per epoch (25k steps per epoch, ~40 epochs to
+# converge). `small` uses 10 episodes per cycle and 4 cycles per epoch: five times more critic/policy
+# updates per env step (40 of each per 500 steps), which is what lets nu = 0.4 converge within 70k steps
+# (README, Measured figures). Evaluation every epoch = every 2000 steps.
+_FETCH_SMALL = {"--episodes-per-cycle": 10, "--cycles-per-epoch": 4}
+
+# Fig. 10 draws policies at points of one run: keep a model snapshot (RUN_DIR/models/model_<step>.eqx) every
+# 5 epochs, and the final model.
+_SNAPSHOTS = {"--save-model": None, "--keep-checkpoints": None, "--checkpoint-every": 5}
+
+EXPERIMENTS = {
+    "fig8": Experiment(
+        title="Fig. 8: hindsight PPGI on FetchReach-v4, nu sweep with and without HER",
+        env_id="FetchReach-v4", metric="eval/success_rate", threshold=0.9,
+        runs={
+            "nu=0 (PPO)": ("ppgi_her.py", {"--nu": 0.0}),
+            "nu=0.4": ("ppgi_her.py", {"--nu": 0.4}),
+            "nu=0.8": ("ppgi_her.py", {"--nu": 0.8}),
+            "nu=1": ("ppgi_her.py", {"--nu": 1.0}),
+            "nu=1, no HER": ("ppgi_her.py", {"--nu": 1.0, "--no-her": None}),
+        },
+        panels={"Fig. 8a: with HER": ["nu=0 (PPO)", "nu=0.4", "nu=0.8", "nu=1"],
+                "Fig. 8b: nu=1 without HER (with HER for reference)": ["nu=1", "nu=1, no HER"]},
+        budgets={
+            "small": Budget((1, 2, 3), {"--env-id": "FetchReach-v4", "--total-timesteps": 70_000, **_FETCH_SMALL},
+                            "10 episodes x 4 cycles per epoch (thesis: 50 x 10), 70k steps, 3 seeds"),
+            "full": Budget((1, 2, 3, 4, 5), {"--env-id": "FetchReach-v4", "--total-timesteps": 1_250_000},
+                           "thesis: 50 epochs of 10 cycles x 50 episodes, batch 256, 5 seeds"),
+        }),
+    "fig5": Experiment(
+        title="Fig. 5a: PPGI on HalfCheetah-v5, nu sweep",
+        env_id="HalfCheetah-v5", metric="eval/episodic_return",
+        runs={"nu=0 (PPO)": ("ppgi.py", {"--nu": 0.0}),
+              "nu=0.2": ("ppgi.py", {"--nu": 0.2}),
+              "nu=1": ("ppgi.py", {"--nu": 1.0})},
+        panels={"Fig. 5a: HalfCheetah-v5": ["nu=0 (PPO)", "nu=0.2", "nu=1"]},
+        budgets={
+            "small": Budget((1, 2, 3), {"--env-id": "HalfCheetah-v5", "--total-timesteps": 80_000,
+                                        "--eval-every": 2, "--n-eval-episodes": 5},
+                            "80k steps = 20 epochs of 4000, eval (5 episodes) every 2 epochs, 3 seeds"),
+            "full": Budget((1, 2, 3, 4, 5), {"--env-id": "HalfCheetah-v5", "--total-timesteps": 1_000_000,
+                                             "--eval-every": 1},
+                           "250 epochs of 4 episodes x 1000 steps (the script's default length), 5 seeds"),
+        }),
+    "fig6": Experiment(
+        title="Fig. 6: HalfCheetah-v5 at nu=0.2, control variate and eta",
+        env_id="HalfCheetah-v5", metric="eval/episodic_return",
+        runs={"no CV, random": ("ppgi.py", {"--nu": 0.2}),
+              "CV, random": ("ppgi_cv.py", {"--nu": 0.2}),
+              "no CV, recent": ("ppgi.py", {"--nu": 0.2, "--eta": "recent"}),
+              "CV, recent": ("ppgi_cv.py", {"--nu": 0.2, "--eta": "recent"})},
+        only={"CV, recent": ("full",)},
+        panels={"Fig. 6a: control variate (eta random)": ["no CV, random", "CV, random"],
+                "Fig. 6a: eta random against recent": ["no CV, random", "no CV, recent", "CV, random", "CV, recent"]},
+        budgets={
+            "small": Budget((1, 2), {"--env-id": "HalfCheetah-v5", "--total-timesteps": 80_000,
+                                     "--eval-every": 2, "--n-eval-episodes": 5},
+                            "as fig5 small but 2 seeds; CV with recent sampling left out (to fit the machine)"),
+            "full": Budget((1, 2, 3, 4, 5), {"--env-id": "HalfCheetah-v5", "--total-timesteps": 1_000_000,
+                                             "--eval-every": 1},
+                           "as fig5 full, M = 4000, 5 seeds"),
+        }),
+    "fig12": Experiment(
+        title="Fig. 12b / 11b: hindsight PPGI on FetchPush-v4, nu=0.8 against nu=1 (batch 1024)",
+        env_id="FetchPush-v4", metric="eval/success_rate", threshold=0.5,
+        runs={"nu=0.8": ("ppgi_her.py", {"--nu": 0.8, **_SNAPSHOTS}),  # its seed 1 is fig10's run
+              "nu=1": ("ppgi_her.py", {"--nu": 1.0})},
+        panels={"Fig. 12b / 11b: FetchPush-v4, batch 1024": ["nu=0.8", "nu=1"]},
+        budgets={
+            "small": Budget((1, 2), {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000,
+                                     "--batch-size": 1024, **_FETCH_SMALL},
+                            "10 episodes x 4 cycles per epoch, 40k steps (thesis: 1000 epochs of 40k), 2 seeds"),
+            "full": Budget((1, 2, 3), {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000_000,
+                                       "--batch-size": 1024},
+                           "thesis: 1000 epochs of 16 cycles x 50 episodes, batch 1024, 3 seeds"),
+        }),
+    # A toy sweep for the tests and for checking a set-up in seconds (not a thesis figure).
+    "smoke": Experiment(
+        title="smoke test: InvertedPendulum-v5, tiny budget", env_id="InvertedPendulum-v5",
+        metric="eval/episodic_return",
+        runs={"nu=0.2": ("ppgi.py", {"--nu": 0.2})},
+        panels={"smoke": ["nu=0.2"]},
+        budgets={b: Budget((1,), {"--env-id": "InvertedPendulum-v5", "--total-timesteps": 400,
+                                  "--steps-per-epoch": 200, "--critic-iters": 5, "--pi-iters": 2, "--v-iters": 2,
+                                  "--policy-batch-size": 64, "--n-eval-episodes": 1, "--eval-every": 1,
+                                  "--num-envs": 1}, "2 epochs of 200 steps") for b in ("small", "full")}),
+    # Fig. 10: saved FetchPush policies at points of one run, drawn by benchmarks/gripper_paths.py. At the small
+    # budget it is fig12's nu=0.8 seed 1 (the same command: one run serves both). At the full budget the
+    # thesis' Fig. 10 setting (Sec. 6.3.2: nu = 1 as Fig. 9, std 0.6, batch 256) for 1600 cycles, with an epoch
+    # of 100 cycles so that snapshots fall after 1400, 1500 and 1600 updates (cycles).
+    "fig10": Experiment(
+        title="Fig. 10: FetchPush-v4 policies at points of training (models for gripper_paths.py)",
+        env_id="FetchPush-v4", metric="eval/success_rate",
+        runs={"FetchPush run": ("ppgi_her.py", {"--nu": 0.8, **_SNAPSHOTS})},
+        per_run={"FetchPush run": {"full": {"--nu": 1.0, "--policy-std": 0.6, "--batch-size": 256,
+                                            "--cycles-per-epoch": 100, "--checkpoint-every": 1}}},
+        panels={"Fig. 10 run": ["FetchPush run"]},
+        budgets={
+            "small": Budget((1,), {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000,
+                                   "--batch-size": 1024, **_FETCH_SMALL},
+                            "fig12 small's nu=0.8 seed 1, snapshots every 10k steps (20 updates)"),
+            "full": Budget((1,), {"--env-id": "FetchPush-v4", "--total-timesteps": 4_000_000},
+                           "nu=1, std 0.6, batch 256, 1600 cycles of 2500 steps, snapshots every 100 cycles; "
+                           "draw 1400/1500/1600"),
+        }),
+}
+
+
+# ---------------------------------------------------------------- runs
+@dataclass
+class Run:
+    experiment: str
+    label: str
+    script: str
+    flags: dict
+    seed: int
+    folder: str
+
+    def argv(self):
+        out = [os.path.join(ROOT, self.script)]
+        for k, v in self.flags.items():
+            out += [k] if v is None else [k, str(v)]
+        return out + ["--seed", str(self.seed)]
+
+
+def make_runs(name, budget, results_dir, seeds=None):
+    exp = EXPERIMENTS[name]
+    b = exp.budgets[budget]
+    runs = []
+    for label, (script, flags) in exp.runs.items():
+        if budget not in exp.only.get(label, (budget,)):
+            continue
+        merged = {**b.flags, **flags, **exp.per_run.get(label, {}).get(budget, {})}
+        key = json.dumps([script, sorted((k, str(v)) for k, v in merged.items())])
+        h = hashlib.sha1(key.encode()).hexdigest()[:10]
+        for seed in (seeds or b.seeds):
+            folder = os.path.join(results_dir, "runs", budget,
+                                  f"{script[:-3]}__{merged['--env-id']}__{h}__s{seed}")
+            runs.append(Run(name, label, script, merged, seed, folder))
+    return runs
+
+
+def progress_of(folder):
+    """(config, progress rows) of the script's run inside `folder`, or None when there is not exactly one."""
+    found = glob.glob(os.path.join(folder, "runs", "*", "progress.csv"))
+    if len(found) != 1:
+        return None
+    run_dir = os.path.dirname(found[0])
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            cfg = json.load(f)
+        with open(found[0], newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, ValueError):
+        return None
+    return cfg, rows, run_dir
+
+
+def is_complete(run):
+    """The run's progress.csv ends at its budget (whole cycles or epochs), and model.eqx is there if asked for."""
+    got = progress_of(run.folder)
+    if got is None:
+        return False
+    cfg, rows, run_dir = got
+    total = int(run.flags["--total-timesteps"])
+    unit = cfg["episodes_per_cycle"] * cfg["episode_steps"] if "episode_steps" in cfg else cfg["steps_per_epoch"]
+    try:
+        last = int(rows[-1]["global_step"]) if rows else -1
+    except (KeyError, ValueError):
+        return False
+    if cfg.get("total_timesteps") != total or cfg.get("seed") != run.seed or last != total // unit * unit:
+        return False
+    return "--save-model" not in run.flags or os.path.isfile(os.path.join(run_dir, "model.eqx"))
+
+
+def run_job(argv, folder):
+    """One run (what a submitit job executes): the plain script, in its own folder, output to log.txt."""
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, "command.txt"), "w") as f:
+        f.write(" ".join(["python", os.path.relpath(argv[0], ROOT), *argv[1:]]) + "\n")
+    t0 = time.time()
+    with open(os.path.join(folder, "log.txt"), "w") as log:
+        proc = subprocess.Popen([sys.executable, *argv], cwd=folder, stdout=log, stderr=subprocess.STDOUT)
+        with open(os.path.join(folder, "pid"), "w") as f:  # a later sweep leaves a live run alone
+            f.write(f"{os.uname().nodename} {proc.pid}\n")
+        rc = proc.wait()
+    if rc != 0:
+        raise RuntimeError(f"{' '.join(argv)} exited with {rc}; see {folder}/log.txt")
+    return time.time() - t0
+
+
+def slurm_argv(run, cpus):
+    """On a cluster node os.cpu_count() is the whole node's: give the scripts --num-envs for the CPUs the job
+    has (the largest divisor of the per-round episodes or steps that fits), unless the run sets it."""
+    argv = run.argv()
+    if "--num-envs" in run.flags:
+        return argv
+    per_round = (int(run.flags.get("--episodes-per-cycle", 50)) if run.script == "ppgi_her.py"
+                 else int(run.flags.get("--steps-per-epoch", 4000)))
+    return argv + ["--num-envs", str(max(d for d in range(1, cpus + 1) if per_round % d == 0))]
+
+
+def still_running(folder):
+    """The run's script is alive on this machine (a sweep was killed but its local job was not)."""
+    try:
+        with open(os.path.join(folder, "pid")) as f:
+            node, pid = f.read().split()
+        if node != os.uname().nodename:
+            return False
+        return os.path.realpath(os.readlink(f"/proc/{int(pid)}/cwd")) == os.path.realpath(folder)
+    except (OSError, ValueError):
+        return False
+
+
+def make_executor(args, budget):
+    import submitit  # noqa: PLC0415 - --list and --collect-only need no job engine
+    folder = os.path.join(args.results_dir, "submitit", budget)
+    if args.cluster == "slurm":
+        try:
+            ex = submitit.AutoExecutor(folder=folder, cluster="slurm")
+        except RuntimeError as e:  # no srun / sbatch on this machine
+            raise UsageError(f"--cluster slurm: {e}") from None
+        params = dict(timeout_min=args.timeout_min, cpus_per_task=args.cpus_per_task, name="ppgi_sweep",
+                      slurm_array_parallelism=args.array_parallelism)
+        if args.partition:
+            params["slurm_partition"] = args.partition
+        if args.mem_gb:
+            params["mem_gb"] = args.mem_gb
+        ex.update_parameters(**params)
+    else:
+        ex = submitit.LocalExecutor(folder=folder)
+        ex.update_parameters(timeout_min=args.timeout_min)
+    return ex
+
+
+def execute(runs, args, budget):
+    """Run what is not complete: locally at most --parallel jobs at a time, on Slurm as one job array."""
+    todo = []
+    for r in runs:
+        if is_complete(r):
+            print(f"skip (done): {r.experiment} {r.label!r} seed {r.seed}", file=sys.stderr)
+            continue
+        if still_running(r.folder):
+            print(f"still running, left alone: {r.folder}", file=sys.stderr)
+            continue
+        if os.path.exists(r.folder):
+            print(f"rerun (incomplete): {r.folder}", file=sys.stderr)
+            shutil.rmtree(r.folder)
+        if r not in todo and all(t.folder != r.folder for t in todo):  # the same run twice in one sweep: once
+            todo.append(r)
+    if not todo:
+        return 0
+    ex = make_executor(args, budget)
+    failed = 0
+    if args.cluster == "slurm":  # one job array; Slurm itself keeps at most --array-parallelism running
+        jobs = ex.map_array(run_job, [slurm_argv(r, args.cpus_per_task) for r in todo], [r.folder for r in todo])
+        print(f"submitted {len(jobs)} runs as Slurm array {jobs[0].job_id.split('_')[0]}", file=sys.stderr)
+        if args.no_wait:
+            print("not waiting (--no-wait): collect later with --collect-only", file=sys.stderr)
+            return 0
+        for job, r in zip(jobs, todo):
+            while not job.done():
+                time.sleep(30)
+            failed += report(job, r)
+        return failed
+    queue, running = list(todo), []  # local: a window of --parallel jobs, the next submitted as one ends
+    while queue or running:
+        while queue and len(running) < args.parallel:
+            r = queue.pop(0)
+            print(f"start: {r.experiment} {r.label!r} seed {r.seed} -> {r.folder}", file=sys.stderr)
+            running.append((ex.submit(run_job, r.argv(), r.folder), r))
+        time.sleep(2)
+        for job, r in [jr for jr in running if jr[0].done()]:
+            running.remove((job, r))
+            failed += report(job, r)
+    return failed
+
+
+def report(job, r):
+    try:
+        secs = job.result()
+        print(f"done: {r.experiment} {r.label!r} seed {r.seed} in {secs:.0f} s", file=sys.stderr)
+        return 0
+    except Exception:  # the run's own last words are in its log
+        try:
+            with open(os.path.join(r.folder, "log.txt")) as f:
+                last = [ln.strip() for ln in f if ln.strip()][-1]
+        except (OSError, IndexError):
+            last = "no log (see the submitit folder)"
+        print(f"FAILED: {r.experiment} {r.label!r} seed {r.seed}: {last}", file=sys.stderr)
+        return 1
+
+
+# ---------------------------------------------------------------- collect, summarise, plot
+def collect(name, budget, results_dir, seeds=None):
+    exp = EXPERIMENTS[name]
+    rows, missing = [], 0
+    for r in make_runs(name, budget, results_dir, seeds):
+        got = progress_of(r.folder) if is_complete(r) else None
+        if got is None:
+            missing += 1
+            continue
+        for p in got[1]:
+            if p.get(exp.metric, "") != "":
+                rows.append(dict(experiment=name, budget=budget, label=r.label, script=r.script, env_id=exp.env_id,
+                                 seed=r.seed, global_step=int(p["global_step"]), epoch=int(p["epoch"]),
+                                 metric=exp.metric, value=float(p[exp.metric]),
+                                 wall_time=float(p["wall_time"])))
+    if missing:
+        print(f"{name} {budget}: {missing} runs not complete, left out", file=sys.stderr)
+    if not rows:
+        return None
+    os.makedirs(results_dir, exist_ok=True)
+    path = os.path.join(results_dir, f"{name}_{budget}.csv")
+    write_csv(path, rows)
+    print(f"wrote {path} ({len(rows)} rows)", file=sys.stderr)
+    return rows
+
+
+def write_csv(path, rows):
+    tmp = path + ".tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def curves(rows, label):
+    """steps, (seeds x steps) values over the eval steps all seeds of `label` share, and the seeds."""
+    by_seed = {}
+    for r in rows:
+        if r["label"] == label:
+            by_seed.setdefault(r["seed"], {})[r["global_step"]] = r["value"]
+    if not by_seed:
+        return None
+    steps = sorted(set.intersection(*(set(d) for d in by_seed.values())))
+    seeds = sorted(by_seed)
+    return np.array(steps), np.array([[by_seed[s][t] for t in steps] for s in seeds]), seeds
+
+
+def bootstrap_ci(vals, n_boot=2000, seed=0):
+    """95% percentile bootstrap interval of the mean across seeds (axis 0), per column."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, vals.shape[0], (n_boot, vals.shape[0]))
+    means = vals[idx].mean(1)
+    return np.percentile(means, 2.5, axis=0), np.percentile(means, 97.5, axis=0)
+
+
+def summarise(name, budget, rows, results_dir):
+    """Per curve (mean over seeds): the final value (95% CI), the best and its step, the mean over all eval
+    points (an area under the curve) and over the last quarter of them, the largest drop from the running
+    best; with a threshold, each seed's first step at it and the mean curve's."""
+    exp = EXPERIMENTS[name]
+    out = []
+    for label in exp.runs:
+        c = curves(rows, label)
+        if c is None:
+            continue
+        steps, vals, seeds = c
+        mean = vals.mean(0)
+        lo, hi = bootstrap_ci(vals)
+        q = max(1, len(steps) // 4)
+        rec = dict(label=label, seeds=" ".join(map(str, seeds)), last_step=int(steps[-1]),
+                   final_mean=round(float(mean[-1]), 3), final_ci_lo=round(float(lo[-1]), 3),
+                   final_ci_hi=round(float(hi[-1]), 3), best_mean=round(float(mean.max()), 3),
+                   best_step=int(steps[mean.argmax()]), mean_over_run=round(float(mean.mean()), 3),
+                   last_quarter_mean=round(float(mean[-q:].mean()), 3),
+                   max_drop_from_best=round(float((np.maximum.accumulate(mean) - mean).max()), 3),
+                   per_seed_final=" ".join(f"{v:.3g}" for v in vals[:, -1]))
+        if exp.threshold is not None:
+            firsts = []
+            for row in vals:
+                hit = np.nonzero(row >= exp.threshold)[0]
+                firsts.append(str(int(steps[hit[0]])) if len(hit) else "-")
+            rec[f"first_step_ge_{exp.threshold}"] = " ".join(firsts)
+            hit = np.nonzero(mean >= exp.threshold)[0]
+            rec[f"first_step_mean_ge_{exp.threshold}"] = int(steps[hit[0]]) if len(hit) else "-"
+        out.append(rec)
+    path = os.path.join(results_dir, f"{name}_{budget}_summary.csv")
+    write_csv(path, out)
+    for rec in out:
+        print("  " + ", ".join(f"{k}={v}" for k, v in rec.items()), file=sys.stderr)
+    return out
+
+
+def plot(name, budget, rows, results_dir):
+    import matplotlib  # noqa: PLC0415
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+    exp = EXPERIMENTS[name]
+    n = len(exp.panels)
+    fig, axes = plt.subplots(1, n, figsize=(max(5.2 * n, 9.5), 3.8), squeeze=False)
+    colours = {label: f"C{i}" for i, label in enumerate(exp.runs)}
+    for ax, (title, labels) in zip(axes[0], exp.panels.items()):
+        for label in labels:
+            c = curves(rows, label)
+            if c is None:
+                continue
+            steps, vals, seeds = c
+            lo, hi = bootstrap_ci(vals)
+            ax.plot(steps, vals.mean(0), color=colours[label], label=f"{label} ({len(seeds)} seeds)")
+            ax.fill_between(steps, lo, hi, color=colours[label], alpha=0.2, linewidth=0)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(exp.metric)
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.suptitle(f"{exp.title} [{budget} budget; mean, 95% bootstrap CI over seeds]", fontsize=10)
+    fig.tight_layout()
+    path = os.path.join(results_dir, f"{name}_{budget}.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"wrote {path}", file=sys.stderr)
+
+
+# ---------------------------------------------------------------- command line
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's usage + message becomes our one line
+        raise UsageError(message)
+
+
+def parse(argv):
+    p = _Parser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("experiments", nargs="*", help=f"one or more of: {', '.join(EXPERIMENTS)}")
+    p.add_argument("--budget", default="small", help="small (this machine) or full (the thesis'; a cluster)")
+    p.add_argument("--seeds", type=int, nargs="+", help="only these seeds (default: the budget's)")
+    p.add_argument("--results-dir", default=RESULTS, help="where runs, CSVs and plots go (default: %(default)s)")
+    p.add_argument("--collect-only", action="store_true", help="run nothing: collect the CSV and plot again")
+    p.add_argument("--list", action="store_true", help="print the experiments, their runs and budgets")
+    p.add_argument("--parallel", type=int, default=1,
+                   help="local runs at a time (default 1: each run already steps 2 env processes)")
+    p.add_argument("--cluster", default="local", help="local (submitit's LocalExecutor) or slurm")
+    p.add_argument("--partition", help="Slurm partition")
+    p.add_argument("--timeout-min", type=int, default=24 * 60, help="per-run time limit in minutes")
+    p.add_argument("--cpus-per-task", type=int, default=8, help="Slurm CPUs per run (env processes follow them)")
+    p.add_argument("--mem-gb", type=int, help="Slurm memory per run")
+    p.add_argument("--array-parallelism", type=int, default=64, help="Slurm array jobs at a time")
+    p.add_argument("--no-wait", action="store_true", help="Slurm: submit and exit (collect later)")
+    args = p.parse_args(argv)
+    if not args.list and not args.experiments:
+        raise UsageError("name at least one experiment (--list shows them)")
+    for name in args.experiments:
+        if name not in EXPERIMENTS:
+            raise UsageError(f"unknown experiment {name!r}; one of {', '.join(EXPERIMENTS)}")
+    if args.budget not in ("small", "full"):
+        raise UsageError(f"--budget must be small or full, got {args.budget!r}")
+    if args.cluster not in ("local", "slurm"):
+        raise UsageError(f"--cluster must be local or slurm, got {args.cluster!r}")
+    for k in ("parallel", "timeout_min", "cpus_per_task", "array_parallelism", "mem_gb"):
+        v = getattr(args, k)
+        if v is not None and v <= 0:
+            raise UsageError(f"--{k.replace('_', '-')} must be positive, got {v}")
+    if args.seeds and any(s < 0 for s in args.seeds):
+        raise UsageError("--seeds must be non-negative")
+    args.results_dir = os.path.abspath(args.results_dir)
+    return args
+
+
+def list_experiments():
+    for name, exp in EXPERIMENTS.items():
+        print(f"{name}: {exp.title}  [{exp.metric}]")
+        for budget, b in exp.budgets.items():
+            print(f"  {budget}: seeds {list(b.seeds)}; {b.note}")
+        for r in make_runs(name, "small", RESULTS)[::len(exp.budgets['small'].seeds)]:
+            print(f"    {r.label}: python {' '.join(os.path.relpath(a, ROOT) if i == 0 else a for i, a in enumerate(r.argv()[:-2]))}")
+
+
+def main(argv=None):
+    try:
+        args = parse(sys.argv[1:] if argv is None else argv)
+    except UsageError as e:
+        print(f"sweep.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    if args.list:
+        list_experiments()
+        return 0
+    failed = 0
+    for name in args.experiments:
+        t0 = time.time()
+        if not args.collect_only:
+            try:
+                failed += execute(make_runs(name, args.budget, args.results_dir, args.seeds), args, args.budget)
+            except UsageError as e:
+                print(f"sweep.py: error: {e}", file=sys.stderr)
+                sys.exit(2)
+            print(f"{name} {args.budget}: runs took {time.time() - t0:.0f} s", file=sys.stderr)
+        rows = collect(name, args.budget, args.results_dir, args.seeds)
+        if rows:
+            summarise(name, args.budget, rows, args.results_dir)
+            plot(name, args.budget, rows, args.results_dir)
+    if failed:
+        print(f"sweep.py: {failed} runs failed", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
