@@ -8,6 +8,7 @@ Q_w is fit on B DDPG-style (one critic step per env step), and the policy follow
 `nu = 0` is exactly PPO; `nu = 1` is the "DDPG variant" of Sec. 5.2.1 (stochastic behaviour policy).
 Usage: python ppgi.py --env-id HalfCheetah-v5 --nu 0.2
 """
+import atexit
 import contextlib
 import csv
 import io
@@ -547,6 +548,7 @@ def make_vector_env(env_id, num_envs, seed):
             else gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode, context="fork"))
     for sig, h in zip((signal.SIGINT, signal.SIGTERM), handlers):
         signal.signal(sig, h)
+    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
     obs, _ = envs.reset(seed=seed)  # seeds env i with seed + i
     return envs, obs.astype(np.float32)
 

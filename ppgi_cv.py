@@ -9,6 +9,7 @@ with the control variate A_w(s, a) = Q_w(s, a) - E_e[Q_w(s, mu(s) + e sigma)] (E
 of the advantage is taken out of the PPO signal and added back, analytically in the mean, by the Q term.
 Usage: python ppgi_cv.py --env-id Ant-v5
 """
+import atexit
 import contextlib
 import csv
 import io
@@ -567,6 +568,7 @@ def make_vector_env(env_id, num_envs, seed):
             else gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode, context="fork"))
     for sig, h in zip((signal.SIGINT, signal.SIGTERM), handlers):
         signal.signal(sig, h)
+    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
     obs, _ = envs.reset(seed=seed)  # seeds env i with seed + i
     return envs, obs.astype(np.float32)
 

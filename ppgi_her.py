@@ -9,6 +9,7 @@ episodes, an off-policy critic Q_w is fit on hindsight transitions, and the poli
 `nu = 0` is exactly PPO (HER has no effect); `nu = 1` is the "DDPG variant" of Sec. 5.2.1.
 Usage: python ppgi_her.py --env-id FetchPush-v2 --nu 0.8
 """
+import atexit
 import contextlib
 import csv
 import io
@@ -638,6 +639,7 @@ def make_vector_env(env_id, num_envs, seed, render=False):
             else gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode, context="fork"))
     for sig, h in zip((signal.SIGINT, signal.SIGTERM), handlers):
         signal.signal(sig, h)
+    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
     envs.reset(seed=seed)  # seeds env i with seed + i; later resets continue each env's own stream
     return envs
 
