@@ -1,20 +1,27 @@
 """PPGI with the control variate on MuJoCo locomotion (thesis Sec. 5.2, Algorithm 2 with useCV, Eq. 35, 37).
 
 Each epoch the Gaussian policy collects 4000 steps (D), stores them in a replay buffer B, an off-policy critic
-Q_w is fit on B DDPG-style (one critic step per env step), and the policy follows
+Q_w is fitted on B DDPG-style (one critic step per env step), and the policy follows
 
     (1 - nu) * PPO-clip(A_hat - A_w)  +  1 * mean_j Q_w(s_j, mu_theta(s_j))              (Eq. 35)
 
 with the control variate A_w(s, a) = Q_w(s, a) - E_e[Q_w(s, mu(s) + e sigma)] (Eq. 37): the critic's estimate
 of the advantage is taken out of the PPO signal and added back, analytically in the mean, by the Q term.
+
+The file, top to bottom: Args; the env; the networks; rollouts (Alg. 2 line 8) and evaluation; the replay
+buffer (line 9); the updates in Alg. 2's order: critic (lines 10-11), advantages (12), learning signals (13-19),
+policy (20-21), V (22); train(). Below the fence line: the run plumbing (run folder, logs, checkpoints,
+signals, input checks, --eval-model), the same in all three scripts.
+
 Usage: python ppgi_cv.py --env-id Ant-v5
 """
+
 import atexit
-import contextlib
 import csv
-import io
+import importlib.util
 import json
 import math
+import multiprocessing
 import os
 import pickle
 import re
@@ -22,7 +29,7 @@ import signal
 import sys
 import time
 import warnings
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Literal, NamedTuple, Optional
 
 import equinox as eqx
@@ -33,6 +40,8 @@ import mujoco
 import numpy as np
 import optax
 import tyro
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
 
 
 @dataclass
@@ -110,8 +119,8 @@ class Args:
     """Adam learning rate of the on-policy critic V_u"""
     v_iters: int = 80
     """full-batch V steps per epoch (thesis A.3)"""
-    log_std_init: float = -0.5
-    """initial log-std of the Gaussian policy (the original MuJoCo code's value)"""
+    policy_std: float = math.exp(-0.5)
+    """initial std of the Gaussian policy (the original MuJoCo code's log-std -0.5)"""
     n_eval_episodes: int = 10
     """evaluation episodes with the deterministic mean action, at the end and every eval-every epochs"""
     eval_every: int = 10
@@ -120,13 +129,38 @@ class Args:
     """draws e ~ N(0, I) for the expectation of Eq. 37 (Qbar), each an antithetic pair (e, -e): 2 critic calls"""
 
 
-SCRIPT = "ppgi_cv.py"  # the name in messages and in the saved config
+POSITIVE = (  # range tables, checked before anything else
+    "total_timesteps steps_per_epoch buffer_size critic_iters batch_size policy_batch_size pi_iters v_iters"
+    " n_eval_episodes nu_step_every num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step cv_samples"
+).split()
+NON_NEGATIVE = ("eval_every", "checkpoint_every")
+FRACTIONS = ("nu", "nu_end", "gamma", "gae_lambda", "polyak")
+ROUND = "epoch"  # one update round of Alg. 2
 
 
-class UsageError(Exception):
-    """Bad input: reported as one line on stderr with a non-zero exit."""
+def steps_per_round(args: Args) -> int:
+    return args.steps_per_epoch
 
 
+def resolve_args(args: Args) -> Args:
+    """The env id that runs, the number of envs and the checks that need them."""
+    env_id = resolve_env_id(args.env_id)
+    S = args.steps_per_epoch
+    num_envs = args.num_envs or max(d for d in range(1, min(S, os.cpu_count() or 1) + 1) if S % d == 0)
+    for ok, msg in (
+        (S % num_envs == 0, f"--steps-per-epoch ({S}) must be a multiple of --num-envs ({num_envs})"),
+        (
+            args.total_timesteps >= S,
+            f"--total-timesteps {args.total_timesteps} is below one epoch; the minimum is steps-per-epoch = {S}",
+        ),
+        (args.buffer_size >= S, f"--buffer-size {args.buffer_size} must hold one epoch ({S} transitions)"),
+    ):
+        if not ok:
+            raise UsageError(msg)
+    return replace(args, env_id=env_id, num_envs=num_envs)
+
+
+# ---------------------------------------------------------------- the env
 LOCOMOTION_TASKS = ("HalfCheetah", "Ant", "Hopper", "Walker2d", "Reacher", "InvertedPendulum", "InvertedDoublePendulum")
 
 
@@ -142,7 +176,7 @@ def resolve_env_id(env_id: str) -> str:
     module = env_id.split(":")[0] + ":" if ":" in env_id else ""  # gymnasium's "module:Env-v0": your own env
     try:
         env = gym.make(env_id)  # imports `module`, which registers the env
-        spec = gym.spec(env_id[len(module):])
+        spec = gym.spec(env_id[len(module) :])
     except gym.error.Error as e:
         raise UsageError(f"unknown env id {env_id!r}: {e}") from None
     except ImportError as e:
@@ -158,14 +192,16 @@ def resolve_env_id(env_id: str) -> str:
 
 
 class Resumable(gym.Wrapper):
-    """An env whose whole state reads and writes as `state`: MuJoCo's MjData (positions, velocities, warm
-    start, derived quantities), the time-limit counter and the env's RNG. A run resumed from a checkpoint thus
-    continues every episode bit for bit; vector envs reach `state` with get_attr / set_attr."""
+    """An env whose whole state reads and writes as `state`: MuJoCo's MjData (positions, velocities, warm start,
+    derived quantities), the time-limit counter and the env's RNG, so that a resumed run continues bit for bit.
+    Vector envs reach it with get_attr / set_attr."""
 
     @property
     def state(self):
         u = self.env.unwrapped
-        return dict(data=u.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=u.np_random.bit_generator.state)
+        return dict(
+            data=u.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=u.np_random.bit_generator.state
+        )
 
     @state.setter
     def state(self, s):
@@ -182,18 +218,20 @@ def make_env(env_id: str, render=False):
     def thunk():
         kw = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
         return Resumable(gym.make(env_id, **kw))
+
     return thunk
 
 
 # ---------------------------------------------------------------- networks
 class Actor(eqx.Module):
     """Gaussian policy: 64x64 tanh mean network and a state-independent trainable log-std."""
+
     mean: eqx.nn.MLP
     log_std: jax.Array
 
-    def __init__(self, in_dim, act_dim, log_std, key):
+    def __init__(self, in_dim, act_dim, std, key):
         self.mean = eqx.nn.MLP(in_dim, act_dim, 64, 2, activation=jax.nn.tanh, key=key)
-        self.log_std = jnp.full(act_dim, log_std, jnp.float32)
+        self.log_std = jnp.full(act_dim, math.log(std), jnp.float32)
 
     def __call__(self, x):
         return jax.vmap(self.mean)(x)
@@ -201,6 +239,7 @@ class Actor(eqx.Module):
 
 class Critic(eqx.Module):
     """Off-policy critic Q_w(s, a): 100x100 ReLU."""
+
     net: eqx.nn.MLP
 
     def __init__(self, in_dim, act_dim, key):
@@ -212,6 +251,7 @@ class Critic(eqx.Module):
 
 class Value(eqx.Module):
     """On-policy critic V_u(s): 64x64 tanh."""
+
     net: eqx.nn.MLP
 
     def __init__(self, in_dim, key):
@@ -221,217 +261,37 @@ class Value(eqx.Module):
         return jax.vmap(self.net)(x)
 
 
+def build_models(obs_dim, act_dim, policy_std, key):
+    ka, kc, kv = jax.random.split(key, 3)
+    return Actor(obs_dim, act_dim, policy_std, ka), Critic(obs_dim, act_dim, kc), Value(obs_dim, kv)
+
+
 def log_prob(actor, x, a):
     mu, log_std = actor(x), actor.log_std
     return jnp.sum(-0.5 * ((a - mu) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi), -1)
 
 
-# ---------------------------------------------------------------- replay buffer B, kept on the device
-class Transition(NamedTuple):
-    obs: jax.Array
-    action: jax.Array      # the executed action clip(a, low, high): what the env saw, what Q_w is fit on
-    reward: jax.Array
-    next_obs: jax.Array    # the true next state, the final observation where an episode ended
-    terminated: jax.Array  # 1 only for a true terminal state: no bootstrap in the Q target
-
-
-class Buffer(NamedTuple):
-    data: Transition  # fixed capacity, so the kernels that read it never recompile
-    ptr: jax.Array
-    size: jax.Array
-
-
-def buffer_init(capacity, obs_dim, act_dim) -> Buffer:
-    z = lambda *s: jnp.zeros((capacity, *s), jnp.float32)
-    return Buffer(Transition(z(obs_dim), z(act_dim), z(), z(obs_dim), z()), jnp.int32(0), jnp.int32(0))
-
-
-@eqx.filter_jit(donate="all")
-def buffer_add(buf: Buffer, batch: Transition) -> Buffer:
-    """Alg. 2 line 9: B = B u D, in place (donated), overwriting the oldest transitions when full."""
-    capacity, n = buf.data.reward.shape[0], batch.reward.shape[0]
-    idx = (buf.ptr + jnp.arange(n)) % capacity
-    data = jax.tree.map(lambda d, x: d.at[idx].set(x), buf.data, batch)
-    return Buffer(data, (buf.ptr + n) % capacity, jnp.minimum(buf.size + n, capacity))
-
-
-def sample_indices(key, buf: Buffer, n, recent=False):
-    """eta = random: n indices uniform over the filled part of B; eta = recent: the newest n transitions."""
-    capacity = buf.data.reward.shape[0]
-    if recent:
-        return (buf.ptr - jnp.minimum(n, buf.size) + jnp.arange(n) % jnp.minimum(n, buf.size)) % capacity
-    return jax.random.randint(key, (n,), 0, buf.size)
-
-
-# ---------------------------------------------------------------- GAE and returns (Alg. 2 line 12, Eq. 32)
-def gae(rewards, values, next_values, terminated, dones, gamma, lam):
-    """Time-major [T, B]. next_values[t] = V(s_{t+1}) of the true next state, so a truncated step bootstraps
-    with V(s_T) of the final observation; a terminated one does not. Returns (advantages, returns-to-go)."""
-    def step(carry, x):
-        adv_next, ret_next = carry
-        r, v, nv, term, done = x
-        delta = r + gamma * (1 - term) * nv - v
-        adv = delta + gamma * lam * (1 - done) * adv_next
-        ret = r + gamma * (1 - term) * jnp.where(done, nv, ret_next)
-        return (adv, ret), (adv, ret)
-    init = (jnp.zeros_like(rewards[0]), jnp.zeros_like(rewards[0]))
-    _, (adv, ret) = jax.lax.scan(step, init, (rewards, values, next_values, terminated, dones), reverse=True)
-    return adv, ret
-
-
-# ---------------------------------------------------------------- jitted update kernels: one lax.scan per phase
-def _tree_where(cond, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
-
-
-def q_loss(critic, x, a, y):
-    return jnp.mean((critic(x, a) - y) ** 2)  # Eq. 27
-
-
-def q_target(critic_target, actor, b: Transition, gamma):
-    """Alg. 2 line 10 as written: y = r + gamma (1 - terminated) Q_w'(s', mu_theta_k(s')) with the CURRENT
-    policy mean, no target actor. A truncated transition bootstraps; only a true terminal does not."""
-    return b.reward + gamma * (1 - b.terminated) * critic_target(b.next_obs, actor(b.next_obs))
-
-
-@eqx.filter_jit
-def critic_phase(critic, critic_target, opt_state, actor, buf: Buffer, key, iters, batch_size, gamma, polyak, opt):
-    """Alg. 2 lines 10-11: `iters` Adam steps on minibatches drawn uniformly from B, with a Polyak update of
-    the target after every step (DDPG-style)."""
-    params, static = eqx.partition(critic, eqx.is_array)
-
-    def step(carry, k):
-        params, target, opt_state = carry
-        b = jax.tree.map(lambda d: d[sample_indices(k, buf, batch_size)], buf.data)
-        y = q_target(eqx.combine(target, static), actor, b, gamma)
-        loss, grads = eqx.filter_value_and_grad(q_loss)(eqx.combine(params, static), b.obs, b.action,
-                                                        jax.lax.stop_gradient(y))
-        updates, opt_state = opt.update(grads, opt_state, params)
-        params = eqx.apply_updates(params, updates)
-        target = jax.tree.map(lambda t, w: polyak * t + (1 - polyak) * w, target, params)  # Alg. 2 line 11
-        return (params, target, opt_state), loss
-
-    init = (params, eqx.filter(critic_target, eqx.is_array), opt_state)
-    (params, target, opt_state), losses = jax.lax.scan(step, init, jax.random.split(key, iters))
-    return eqx.combine(params, static), eqx.combine(target, static), opt_state, losses.mean()
-
-
-class OnPolicyBatch(NamedTuple):
-    """D flattened to [steps, ...]: obs, the unclipped sampled action, the learning signal l."""
-    obs: jax.Array
-    action: jax.Array
-    signal: jax.Array
-
-
-def policy_loss(actor, critic, x, a, logp_old, signal, xq, nu, b, clip_coef):
-    """Eq. 36: -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j)). Q_w is not differentiated
-    (only `actor` is), and the Q term reaches the mean network only: log-std does not enter mu."""
-    logp = log_prob(actor, x, a)
-    ratio = jnp.exp(logp - logp_old)
-    ppo = jnp.mean(jnp.minimum(ratio * signal, jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef) * signal))
-    q = jnp.mean(critic(xq, actor(xq)))
-    aux = dict(approx_kl=jnp.mean(logp_old - logp), clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef),
-               ppo_objective=ppo, q_objective=q)
-    return -(1 - nu) * ppo - b * q, aux
-
-
-@eqx.filter_jit
-def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key, nu, b, iters, m, recent,
-                 clip_coef, target_kl, opt):
-    """Alg. 2 lines 20-21: `iters` full-batch Adam steps, a fresh draw of M states from B per step by eta.
-    Early stop when approx. KL > 1.5 x target (only if nu < 1)."""
-    logp_old = jax.lax.stop_gradient(log_prob(actor, data.obs, data.action))
-    params, static = eqx.partition(actor, eqx.is_array)
-
-    def step(carry, k):
-        params, opt_state, stopped = carry
-        xq = buf.data.obs[sample_indices(k, buf, m, recent)]
-        (loss, aux), grads = eqx.filter_value_and_grad(policy_loss, has_aux=True)(
-            eqx.combine(params, static), critic, data.obs, data.action, logp_old, data.signal, xq, nu, b, clip_coef)
-        stopped = stopped | ((aux["approx_kl"] > 1.5 * target_kl) & (nu < 1))
-        updates, new_opt_state = opt.update(grads, opt_state, params)
-        params, opt_state = _tree_where(stopped, (params, opt_state), (eqx.apply_updates(params, updates), new_opt_state))
-        return (params, opt_state, stopped), (loss, aux, ~stopped)
-
-    init = (params, opt_state, jnp.array(False))
-    (params, opt_state, _), (loss, aux, active) = jax.lax.scan(step, init, jax.random.split(key, iters))
-    n = active.sum()
-    stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()} | dict(
-        approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)  # the KL that stopped it
-    return eqx.combine(params, static), opt_state, stats
-
-
-@eqx.filter_jit
-def value_phase(value, opt_state, obs, returns, iters, opt):
-    """Alg. 2 line 22, Eq. 32: `iters` full-batch steps of MSE to the discounted returns-to-go."""
-    params, static = eqx.partition(value, eqx.is_array)
-
-    def step(carry, _):
-        params, opt_state = carry
-        loss, grads = eqx.filter_value_and_grad(lambda v: jnp.mean((v(obs) - returns) ** 2))(eqx.combine(params, static))
-        updates, opt_state = opt.update(grads, opt_state, params)
-        return (eqx.apply_updates(params, updates), opt_state), loss
-
-    (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), None, length=iters)
-    return eqx.combine(params, static), opt_state, losses[0]
-
-
-@eqx.filter_jit
-def advantages(value, d, gamma, lam):
-    """GAE over D (time-major [S, N] per env; the epoch's last step bootstraps as a truncation), with the
-    advantages normalised over the batch. Returns flat [S*N] advantages and returns-to-go."""
-    S, N = d.reward.shape
-    v = value(d.obs.reshape(S * N, -1)).reshape(S, N)
-    nv = value(d.next_obs.reshape(S * N, -1)).reshape(S, N)
-    dones = d.done.at[-1].set(1.0)  # the batch ends mid-episode: bootstrap there with V(s')
-    adv, ret = gae(d.reward, v, nv, d.terminated, dones, gamma, lam)
-    return ((adv - adv.mean()) / (adv.std() + 1e-8)).reshape(-1), ret.reshape(-1)
-
-
-def q_bar(critic, actor, obs, key, n_samples):
-    """Eq. 37: Qbar(s) = E_{e~N(0,I)}[Q_w(s, mu(s) + e sigma)], over n_samples antithetic pairs (e, -e): exact
-    for a critic linear in the action, and lower variance than 2 n_samples independent draws."""
-    mu, sigma = actor(obs), jnp.exp(actor.log_std)
-    eps = jax.random.normal(key, (n_samples, *mu.shape))
-    return jnp.mean(jax.vmap(lambda e: (critic(obs, mu + e * sigma) + critic(obs, mu - e * sigma)) / 2)(eps), 0)
-
-
-@eqx.filter_jit
-def control_variate(critic, actor, obs, action, key, n_samples):
-    """Alg. 2 lines 14-15: A_w = Q_w(s, a) - Qbar(s), a constant of the policy update (no gradient flows
-    through it). `action` is the unclipped sample, drawn from the same Gaussian Qbar averages over, so that
-    E_{a~pi}[A_w] = 0; Q_w sees actions beyond the bounds only as far as that Gaussian reaches."""
-    return jax.lax.stop_gradient(critic(obs, action) - q_bar(critic, actor, obs, key, n_samples))
-
-
-def nu_at(epoch, args) -> float:
-    """Sec. 6.3.5 annealing: hold nu for nu_hold_epochs, then move it by nu_step every nu_step_every epochs."""
-    if args.nu_end is None or epoch < args.nu_hold_epochs:
-        return args.nu
-    k = (epoch - args.nu_hold_epochs) // args.nu_step_every + 1
-    return max(args.nu_end, args.nu - k * args.nu_step) if args.nu_end < args.nu else min(args.nu_end, args.nu + k * args.nu_step)
-
-
-# ---------------------------------------------------------------- rollouts and evaluation (CPU MuJoCo)
+# ---------------------------------------------------------------- rollouts (Alg. 2 line 8) and evaluation
 class Rollout(NamedTuple):
     """D, time-major [S, N, ...] for S vector steps of N envs."""
+
     obs: np.ndarray
-    action: np.ndarray       # the sample, for the PPO ratio
+    action: np.ndarray  # the sample, for the PPO ratio
     action_exec: np.ndarray  # clip(sample, low, high), sent to the env and stored in B
     reward: np.ndarray
-    next_obs: np.ndarray     # the final observation where an episode ended (never the reset observation)
+    next_obs: np.ndarray  # the final observation where an episode ended (never the reset observation)
     terminated: np.ndarray
-    done: np.ndarray         # terminated or truncated: the GAE recursion stops here
+    done: np.ndarray  # terminated or truncated: the GAE recursion stops here
 
 
-def collect(envs, policy, obs, S, ep_ret, ep_len, finished):
-    """S vector steps from `obs`. The envs reset in the same step an episode ends (SAME_STEP autoreset), so
-    no stored transition crosses a reset; finished episodes' (return, length) go to `finished`."""
-    n, od = obs.shape
-    ad = envs.single_action_space.shape[0]
-    low, high = envs.single_action_space.low, envs.single_action_space.high
-    f32 = lambda *s: np.zeros((S, n, *s), np.float32)
-    d = Rollout(f32(od), f32(ad), f32(ad), f32(), f32(od), f32(), f32())
+def collect(envs, policy, obs, S, ep_ret, ep_len):
+    """S vector steps from `obs`. The envs reset in the same step an episode ends (SAME_STEP autoreset), so no
+    stored transition crosses a reset. Returns D, the next obs and the (return, length) of finished episodes;
+    ep_ret / ep_len carry the running episodes across epochs."""
+    n, obs_dim = obs.shape
+    act_dim, low, high = envs.single_action_space.shape[0], envs.single_action_space.low, envs.single_action_space.high
+    f32 = lambda *shape: np.zeros((S, n, *shape), np.float32)  # noqa: E731
+    d, finished = Rollout(f32(obs_dim), f32(act_dim), f32(act_dim), f32(), f32(obs_dim), f32(), f32()), []
     for t in range(S):
         d.obs[t] = obs
         a = policy(obs)
@@ -446,7 +306,7 @@ def collect(envs, policy, obs, S, ep_ret, ep_len, finished):
             d.next_obs[t, i] = info["final_obs"][i]
             finished.append((float(ep_ret[i]), int(ep_len[i])))
             ep_ret[i], ep_len[i] = 0.0, 0
-    return d, obs
+    return d, obs, finished
 
 
 def host_mean(actor):
@@ -455,10 +315,11 @@ def host_mean(actor):
     layers = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in actor.mean.layers]
 
     def mean(x):
-        for i, (w, b) in enumerate(layers):
-            x = x @ w.T + b
+        for i, (weight, bias) in enumerate(layers):
+            x = x @ weight.T + bias
             x = np.tanh(x) if i < len(layers) - 1 else x  # the Actor's tanh hidden layers, linear output
         return x
+
     return mean
 
 
@@ -469,11 +330,12 @@ def make_policy(actor, rng, deterministic=False):
     def policy(obs):
         mu = mean(obs)
         return mu if deterministic else mu + std * rng.standard_normal(mu.shape).astype(np.float32)
+
     return policy
 
 
 def evaluate(env, actor, n_episodes, frames=None):
-    """Mean return and length of n episodes with the deterministic mean action, on a separate env. With a
+    """Mean return and length of n episodes with the deterministic mean action, on an env of its own. With a
     `frames` list, the first episode's rendered frames are appended to it."""
     policy, returns, lengths = make_policy(actor, None, deterministic=True), [], []
     low, high = env.action_space.low, env.action_space.high
@@ -490,177 +352,733 @@ def evaluate(env, actor, n_episodes, frames=None):
     return dict(episodic_return=float(np.mean(returns)), episodic_length=float(np.mean(lengths)))
 
 
-# ---------------------------------------------------------------- set-up, checks, saving
-def check_positive(args, names):
-    """One line for the first of `names` that is set (not None) and not positive."""
-    for name in names:
-        v = getattr(args, name)
-        if v is not None and not v > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v}")
+def model_like(env_id):
+    """What --save-model writes: policy and critic, shaped for env_id (to load a saved model into)."""
+    env = make_env(env_id)()
+    actor, critic, _ = build_models(
+        env.observation_space.shape[0], env.action_space.shape[0], 1.0, jax.random.PRNGKey(0)
+    )
+    env.close()
+    return actor, critic
 
 
-def resolve_args(args: Args) -> Args:
-    """Validate the input and fill the defaults that depend on the machine."""
-    def check(ok, msg):
-        if not ok:
-            raise UsageError(msg)
-    check_positive(args, ("total_timesteps", "steps_per_epoch", "buffer_size", "critic_iters", "batch_size",
-                          "policy_batch_size", "pi_iters", "v_iters", "n_eval_episodes", "nu_step_every",
-                          "num_envs", "critic_lr", "policy_lr", "vf_lr", "clip_coef", "target_kl", "nu_step"))
-    check_positive(args, ("cv_samples",))
-    check(args.eval_every >= 0, f"--eval-every must be >= 0, got {args.eval_every}")
-    for name in ("nu", "nu_end", "gamma", "gae_lambda", "polyak"):
-        v = getattr(args, name)
-        check(v is None or 0.0 <= v <= 1.0, f"--{name.replace('_', '-')} must be in [0, 1], got {v}")
-    env_id = resolve_env_id(args.env_id)
-    S = args.steps_per_epoch
-    num_envs = args.num_envs or max(d for d in range(1, min(S, os.cpu_count() or 1) + 1) if S % d == 0)
-    check(S % num_envs == 0, f"--steps-per-epoch ({S}) must be a multiple of --num-envs ({num_envs})")
-    check(args.total_timesteps >= S, f"--total-timesteps {args.total_timesteps} is below one epoch; "
-          f"the minimum is steps-per-epoch = {S}")
-    check(args.buffer_size >= S, f"--buffer-size {args.buffer_size} must hold one epoch ({S} transitions)")
-    check(args.checkpoint_every >= 0, f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
-    check_extras(args, env_id)
-    return Args(**asdict(args) | dict(env_id=env_id, num_envs=num_envs))
+def evaluate_model(env_id, model, seed, n_episodes):
+    """A saved model's evaluation on an env of its own seeded `seed`: --save-model records it, --eval-model repeats it."""
+    env = make_env(env_id)()
+    env.reset(seed=seed)
+    result = evaluate(env, model[0], n_episodes)
+    env.close()
+    return result
 
 
-def render_check(env_id, conn):
-    """Render one frame and load the mp4 encoder; sends "" or the error. Runs in a child process: an EGL
-    context made in the main process would hang the env processes forked after it."""
-    try:
-        env = make_env(env_id, render=True)()
-        env.reset(seed=0)
-        env.render()
-        env.close()
-        import imageio_ffmpeg  # noqa: F401, PLC0415 - writes the mp4 files
-        conn.send("")
-    except Exception as e:
-        conn.send(f"{type(e).__name__}: {e}".splitlines()[0])
+# ---------------------------------------------------------------- replay buffer B, kept on the device
+class Transition(NamedTuple):
+    obs: jax.Array
+    action: jax.Array  # the executed action clip(a, low, high): what the env saw, what Q_w is fitted on
+    reward: jax.Array
+    next_obs: jax.Array  # the true next state, the final observation where an episode ended
+    terminated: jax.Array  # 1 only for a true terminal state: no bootstrap in the Q target
 
 
-def check_extras(args, env_id):
-    """--capture-video and --track need more than training does: check them before anything is written."""
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL (a GPU, or Mesa's CPU renderer); or osmesa
-        import multiprocessing  # noqa: PLC0415
-        ctx = multiprocessing.get_context("fork")
-        ours, theirs = ctx.Pipe()
-        proc = ctx.Process(target=render_check, args=(env_id, theirs))
-        proc.start()
-        proc.join()
-        err = ours.recv() if ours.poll() else f"the check died with exit code {proc.exitcode}"
-        if err:
-            raise UsageError(f"--capture-video cannot render or encode (MUJOCO_GL={os.environ['MUJOCO_GL']}): "
-                             f"{err}; README: Videos")
-    if args.track:
-        import importlib.util  # noqa: PLC0415
-        if importlib.util.find_spec("wandb") is None:
-            raise UsageError("--track needs Weights & Biases: pip install wandb")
+class Buffer(NamedTuple):
+    data: Transition  # fixed capacity, so the kernels that read it never recompile
+    ptr: jax.Array
+    size: jax.Array
 
 
-def make_vector_env(env_id, num_envs, seed):
-    fns = [make_env(env_id) for _ in range(num_envs)]
-    mode = gym.vector.AutoresetMode.SAME_STEP  # the final obs comes in info["final_obs"], the reset obs as obs
-    # The env processes ignore SIGINT / SIGTERM (a Ctrl-C reaches the whole process group): the main process
-    # alone decides when to stop, at the end of an epoch, after writing a checkpoint.
-    handlers = [signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)]
-    envs = (gym.vector.SyncVectorEnv(fns, autoreset_mode=mode) if num_envs == 1
-            else gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode, context="fork"))
-    for sig, h in zip((signal.SIGINT, signal.SIGTERM), handlers):
-        signal.signal(sig, h)
-    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
-    obs, _ = envs.reset(seed=seed)  # seeds env i with seed + i
-    return envs, obs.astype(np.float32)
+def buffer_init(capacity, obs_dim, act_dim) -> Buffer:
+    z = lambda *shape: jnp.zeros((capacity, *shape), jnp.float32)  # noqa: E731
+    return Buffer(Transition(z(obs_dim), z(act_dim), z(), z(obs_dim), z()), jnp.int32(0), jnp.int32(0))
 
 
-def build_models(obs_dim, act_dim, log_std_init, key):
-    ka, kc, kv = jax.random.split(key, 3)
-    return Actor(obs_dim, act_dim, log_std_init, ka), Critic(obs_dim, act_dim, kc), Value(obs_dim, kv)
+@eqx.filter_jit(donate="all")
+def buffer_add(buf: Buffer, batch: Transition) -> Buffer:
+    """Alg. 2 line 9: B = B u D, in place (donated), overwriting the oldest transitions when full."""
+    capacity, n = buf.data.reward.shape[0], batch.reward.shape[0]
+    idx = (buf.ptr + jnp.arange(n)) % capacity
+    data = jax.tree.map(lambda d, x: d.at[idx].set(x), buf.data, batch)
+    return Buffer(data, (buf.ptr + n) % capacity, jnp.minimum(buf.size + n, capacity))
 
 
-def save_model(path, actor, critic):
-    tmp = path + ".tmp"
-    eqx.tree_serialise_leaves(tmp, (actor, critic))
-    os.replace(tmp, path)  # atomic: no half-written model survives a kill
+def filled(buf: Buffer) -> Buffer:
+    """The transitions B holds: what a checkpoint keeps of it."""
+    return buf._replace(data=jax.tree.map(lambda x: x[: int(buf.size)], buf.data))
 
 
-# ---------------------------------------------------------------- checkpoints, interrupts, divergence
+def sample_indices(key, buf: Buffer, n, recent=False):
+    """eta = random: n indices uniform over the filled part of B; eta = recent: the newest n transitions."""
+    capacity = buf.data.reward.shape[0]
+    if recent:
+        return (buf.ptr - jnp.minimum(n, buf.size) + jnp.arange(n) % jnp.minimum(n, buf.size)) % capacity
+    return jax.random.randint(key, (n,), 0, buf.size)
+
+
+# ---------------------------------------------------------------- critic Q_w (Alg. 2 lines 10-11)
+def tree_where(cond, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def q_loss(critic, x, a, y):
+    return jnp.mean((critic(x, a) - y) ** 2)  # Eq. 27
+
+
+def q_target(critic_target, actor, mb: Transition, gamma):
+    """Alg. 2 line 10 as written: y = r + gamma (1 - terminated) Q_w'(s', mu_theta_k(s')) with the CURRENT
+    policy mean, no target actor. A truncated transition bootstraps; only a true terminal does not."""
+    return mb.reward + gamma * (1 - mb.terminated) * critic_target(mb.next_obs, actor(mb.next_obs))
+
+
+@eqx.filter_jit
+def critic_phase(critic, critic_target, opt_state, actor, buf: Buffer, key, iters, batch_size, gamma, polyak, opt):
+    """Alg. 2 lines 10-11: `iters` Adam steps on minibatches drawn uniformly from B, with a Polyak update of
+    the target after every step (DDPG-style)."""
+    params, static = eqx.partition(critic, eqx.is_array)
+
+    def step(carry, k):
+        params, target, opt_state = carry
+        mb = jax.tree.map(lambda d: d[sample_indices(k, buf, batch_size)], buf.data)
+        y = q_target(eqx.combine(target, static), actor, mb, gamma)
+        loss, grads = eqx.filter_value_and_grad(q_loss)(
+            eqx.combine(params, static), mb.obs, mb.action, jax.lax.stop_gradient(y)
+        )
+        updates, opt_state = opt.update(grads, opt_state, params)
+        params = eqx.apply_updates(params, updates)
+        target = jax.tree.map(lambda t, w: polyak * t + (1 - polyak) * w, target, params)  # Alg. 2 line 11
+        return (params, target, opt_state), loss
+
+    init = (params, eqx.filter(critic_target, eqx.is_array), opt_state)
+    (params, target, opt_state), losses = jax.lax.scan(step, init, jax.random.split(key, iters))
+    return eqx.combine(params, static), eqx.combine(target, static), opt_state, losses.mean()
+
+
+# ---------------------------------------------------------------- advantages (Alg. 2 line 12, Eq. 32)
+def gae(rewards, values, next_values, terminated, dones, gamma, lam):
+    """Time-major [T, B]. next_values[t] = V(s_{t+1}) of the true next state, so a truncated step bootstraps
+    with V(s_T) of the final observation; a terminated one does not. Returns (advantages, returns-to-go)."""
+
+    def step(carry, x):
+        adv_next, ret_next = carry
+        r, v, nv, term, done = x
+        delta = r + gamma * (1 - term) * nv - v
+        adv = delta + gamma * lam * (1 - done) * adv_next
+        ret = r + gamma * (1 - term) * jnp.where(done, nv, ret_next)
+        return (adv, ret), (adv, ret)
+
+    init = (jnp.zeros_like(rewards[0]), jnp.zeros_like(rewards[0]))
+    _, (adv, ret) = jax.lax.scan(step, init, (rewards, values, next_values, terminated, dones), reverse=True)
+    return adv, ret
+
+
+@eqx.filter_jit
+def advantages(value, d, gamma, lam):
+    """GAE over D (time-major [S, N] per env; the epoch's last step bootstraps as a truncation), with the
+    advantages normalised over the batch. Returns flat [S*N] advantages and returns-to-go."""
+    S, N = d.reward.shape
+    v = value(d.obs.reshape(S * N, -1)).reshape(S, N)
+    nv = value(d.next_obs.reshape(S * N, -1)).reshape(S, N)
+    dones = d.done.at[-1].set(1.0)  # the batch ends mid-episode: bootstrap there with V(s')
+    adv, ret = gae(d.reward, v, nv, d.terminated, dones, gamma, lam)
+    return ((adv - adv.mean()) / (adv.std() + 1e-8)).reshape(-1), ret.reshape(-1)
+
+
+# ---------------------------------------------------------------- learning signals (Alg. 2 lines 13-19, Eq. 37)
+def q_bar(critic, actor, obs, key, n_samples):
+    """Eq. 37: Qbar(s) = E_{e~N(0,I)}[Q_w(s, mu(s) + e sigma)], over n_samples antithetic pairs (e, -e): exact
+    for a critic linear in the action, and lower variance than 2 n_samples independent draws."""
+    mu, sigma = actor(obs), jnp.exp(actor.log_std)
+    eps = jax.random.normal(key, (n_samples, *mu.shape))
+    return jnp.mean(jax.vmap(lambda e: (critic(obs, mu + e * sigma) + critic(obs, mu - e * sigma)) / 2)(eps), 0)
+
+
+@eqx.filter_jit
+def control_variate(critic, actor, obs, action, key, n_samples):
+    """Alg. 2 lines 14-15: A_w = Q_w(s, a) - Qbar(s), a constant of the policy update (no gradient flows
+    through it). `action` is the unclipped sample, drawn from the same Gaussian Qbar averages over, so that
+    E_{a~pi}[A_w] = 0; Q_w sees actions beyond the bounds only as far as that Gaussian reaches."""
+    return jax.lax.stop_gradient(critic(obs, action) - q_bar(critic, actor, obs, key, n_samples))
+
+
+# ---------------------------------------------------------------- policy (Alg. 2 lines 20-21, Eq. 35)
+class OnPolicyBatch(NamedTuple):
+    """D flattened to [steps, ...]: obs, the unclipped sampled action, the learning signal."""
+
+    obs: jax.Array
+    action: jax.Array
+    learning_signal: jax.Array  # Alg. 2 lines 13-19: A_hat - A_w with the control variate
+
+
+def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef):
+    """Eq. 36: -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j)). Q_w is not differentiated
+    (only `actor` is), and the Q term reaches the mean network only: log-std does not enter mu."""
+    logp = log_prob(actor, x, a)
+    ratio = jnp.exp(logp - logp_old)
+    clipped = jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef)
+    ppo = jnp.mean(jnp.minimum(ratio * learning_signal, clipped * learning_signal))
+    q = jnp.mean(critic(xq, actor(xq)))
+    aux = dict(
+        approx_kl=jnp.mean(logp_old - logp),
+        clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef),
+        ppo_objective=ppo,
+        q_objective=q,
+    )
+    return -(1 - nu) * ppo - b * q, aux
+
+
+@eqx.filter_jit
+def policy_phase(
+    actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key, nu, b, iters, m, recent, clip_coef, target_kl, opt
+):
+    """Alg. 2 lines 20-21: `iters` full-batch Adam steps, a fresh draw of M states from B per step by eta.
+    Early stop when approx. KL > 1.5 x target (only if nu < 1)."""
+    logp_old = jax.lax.stop_gradient(log_prob(actor, data.obs, data.action))
+    params, static = eqx.partition(actor, eqx.is_array)
+
+    def step(carry, k):
+        params, opt_state, stopped = carry
+        xq = buf.data.obs[sample_indices(k, buf, m, recent)]
+        (loss, aux), grads = eqx.filter_value_and_grad(policy_loss, has_aux=True)(
+            eqx.combine(params, static),
+            critic,
+            data.obs,
+            data.action,
+            logp_old,
+            data.learning_signal,
+            xq,
+            nu,
+            b,
+            clip_coef,
+        )
+        stopped = stopped | ((aux["approx_kl"] > 1.5 * target_kl) & (nu < 1))
+        updates, new_opt_state = opt.update(grads, opt_state, params)
+        params, opt_state = tree_where(
+            stopped, (params, opt_state), (eqx.apply_updates(params, updates), new_opt_state)
+        )
+        return (params, opt_state, stopped), (loss, aux, ~stopped)
+
+    init = (params, opt_state, jnp.array(False))
+    (params, opt_state, _), (loss, aux, active) = jax.lax.scan(step, init, jax.random.split(key, iters))
+    n = active.sum()
+    stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
+    stats |= dict(approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)
+    return eqx.combine(params, static), opt_state, stats  # approx_kl: the KL that stopped the loop
+
+
+# ---------------------------------------------------------------- on-policy critic V_u (Alg. 2 line 22, Eq. 32)
+@eqx.filter_jit
+def value_phase(value, opt_state, obs, returns, iters, opt):
+    """`iters` full-batch steps of MSE to the discounted returns-to-go."""
+    params, static = eqx.partition(value, eqx.is_array)
+
+    def step(carry, _):
+        params, opt_state = carry
+        loss, grads = eqx.filter_value_and_grad(lambda v: jnp.mean((v(obs) - returns) ** 2))(
+            eqx.combine(params, static)
+        )
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return (eqx.apply_updates(params, updates), opt_state), loss
+
+    (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), None, length=iters)
+    return eqx.combine(params, static), opt_state, losses[0]
+
+
+# ---------------------------------------------------------------- training (Algorithm 2)
+class Learner(NamedTuple):
+    """Everything Alg. 2 learns: with B, the RNGs and the envs' states, what a checkpoint holds."""
+
+    actor: Actor
+    critic: Critic
+    critic_target: Critic
+    value: Value
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    value_opt: optax.OptState
+    key: jax.Array  # the kernels' draws: minibatches and Q-term states
+
+
+def nu_at(epoch, args) -> float:
+    """Sec. 6.3.5 annealing: hold nu for nu_hold_epochs, then move it by nu_step every nu_step_every epochs."""
+    if args.nu_end is None or epoch < args.nu_hold_epochs:
+        return args.nu
+    k = (epoch - args.nu_hold_epochs) // args.nu_step_every + 1
+    return (
+        max(args.nu_end, args.nu - k * args.nu_step)
+        if args.nu_end < args.nu
+        else min(args.nu_end, args.nu + k * args.nu_step)
+    )
+
+
+def train(args: Args, run):
+    """Algorithm 2; `run` (below the fence) keeps the logs and checkpoints."""
+    S, num_epochs = args.steps_per_epoch // args.num_envs, args.total_timesteps // args.steps_per_epoch
+    # SAME_STEP autoreset: the final obs of an episode comes in info["final_obs"]. The env processes fork first.
+    envs, obs = make_vector_env(args.env_id, args.num_envs, args.seed, gym.vector.AutoresetMode.SAME_STEP)
+    obs = obs.astype(np.float32)
+    eval_env = make_env(args.env_id, render=args.capture_video)()
+    eval_env.reset(seed=args.seed + 10_000)
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    rng = np.random.default_rng(args.seed)
+    key, model_key = jax.random.split(jax.random.PRNGKey(args.seed))
+    actor, critic, value = build_models(obs_dim, act_dim, args.policy_std, model_key)
+    pi_opt, q_opt, v_opt = optax.adam(args.policy_lr), optax.adam(args.critic_lr), optax.adam(args.vf_lr)
+    opt_init = lambda opt, net: opt.init(eqx.filter(net, eqx.is_array))  # noqa: E731
+    L = Learner(
+        actor, critic, critic, value, opt_init(pi_opt, actor), opt_init(q_opt, critic), opt_init(v_opt, value), key
+    )  # the target critic starts as Q_w
+    buf = buffer_init(args.buffer_size, obs_dim, act_dim)  # allocated in full: it never grows
+    print(
+        f"replay buffer: {sum(x.nbytes for x in buf.data) / 2**20:.1f} MiB for {args.buffer_size} transitions",
+        file=sys.stderr,
+    )
+    ep_ret, ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64)
+    start, last_return = 0, float("nan")
+    restored = run.begin(num_epochs * args.steps_per_epoch, (L, buf))
+    if restored:
+        (L, buf), host = restored
+        envs.set_attr("state", host["envs"])
+        eval_env.state = host["eval_env"]
+        rng.bit_generator.state = host["rng"]
+        obs, ep_ret, ep_len, start, last_return = (host[k] for k in ("obs", "ep_ret", "ep_len", "epoch", "last_return"))
+    flat = lambda x: x.reshape(S * args.num_envs, *x.shape[2:])  # noqa: E731 - [S, N, ...] -> [S*N, ...]
+
+    for epoch in range(start, num_epochs):
+        global_step, nu = (epoch + 1) * args.steps_per_epoch, nu_at(epoch, args)
+        # Alg. 2 line 8: D, steps_per_epoch steps of the stochastic policy pi_theta_k
+        t0 = time.time()
+        d, obs, finished = collect(envs, make_policy(L.actor, rng), obs, S, ep_ret, ep_len)
+        t_rollout = time.time() - t0
+
+        # Alg. 2 line 9: B = B u D
+        buf = buffer_add(
+            buf, Transition(flat(d.obs), flat(d.action_exec), flat(d.reward), flat(d.next_obs), flat(d.terminated))
+        )
+        # Alg. 2 lines 10-11: critic_iters steps on minibatches from B, Polyak after each
+        t0 = time.time()
+        key, kq, kp, kc = jax.random.split(L.key, 4)
+        critic, critic_target, critic_opt, qf_loss = critic_phase(
+            L.critic,
+            L.critic_target,
+            L.critic_opt,
+            L.actor,
+            buf,
+            kq,
+            args.critic_iters,
+            args.batch_size,
+            args.gamma,
+            args.polyak,
+            q_opt,
+        )
+        L = L._replace(critic=critic, critic_target=critic_target, critic_opt=critic_opt, key=key)
+        t_critic = time.time() - t0
+
+        # Alg. 2 line 12: GAE on D with V_u
+        t0 = time.time()
+        adv, ret = advantages(L.value, d, args.gamma, args.gae_lambda)
+        # Alg. 2 lines 13-19: l = A_hat - A_w, b = 1. A_hat is normalised over D, then A_w (reward units) is
+        # subtracted: the two are in different units, so Eq. 35's cancellation against the Q term is approximate.
+        a_w = control_variate(L.critic, L.actor, flat(d.obs), flat(d.action), kc, args.cv_samples)
+        data = OnPolicyBatch(flat(d.obs), flat(d.action), adv - a_w)
+        # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
+        nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
+        actor, actor_opt, pstats = policy_phase(
+            L.actor,
+            L.actor_opt,
+            L.critic,
+            data,
+            buf,
+            kp,
+            nu_j,
+            jnp.float32(1.0),
+            args.pi_iters,
+            args.policy_batch_size,
+            args.eta == "recent",
+            args.clip_coef,
+            args.target_kl,
+            pi_opt,
+        )
+        L = L._replace(actor=actor, actor_opt=actor_opt)
+        t_policy = time.time() - t0
+
+        # Alg. 2 line 22: V_u on the returns-to-go of D
+        t0 = time.time()
+        value, value_opt, v_loss = value_phase(L.value, L.value_opt, data.obs, ret, args.v_iters, v_opt)
+        L = L._replace(value=value, value_opt=value_opt)
+        t_value = time.time() - t0
+
+        # bookkeeping: the NaN guard, evaluation every eval_every epochs, the logs, checkpoints
+        losses = {"qf_loss": float(qf_loss), "cv_abs_mean": float(jnp.abs(a_w).mean()), "value_loss": float(v_loss)}
+        losses |= {k: float(v) for k, v in pstats.items()}
+        run.check_finite(
+            global_step,
+            {
+                "observations": d.next_obs,
+                "rewards": d.reward,
+                "critic loss": losses["qf_loss"],
+                "policy loss": losses["policy_loss"],
+                "value loss": losses["value_loss"],
+                "critic parameters": L.critic,
+                "policy parameters": L.actor,
+                "value parameters": L.value,
+            },
+        )
+        is_eval = epoch == num_epochs - 1 or (args.eval_every and (epoch + 1) % args.eval_every == 0)
+        frames = [] if is_eval and args.capture_video else None
+        ev = evaluate(eval_env, L.actor, args.n_eval_episodes, frames) if is_eval else {}
+        run.save_video(frames, global_step, eval_env.metadata["render_fps"])
+        last_return = float(np.mean([r for r, _ in finished])) if finished else last_return
+        run.log(
+            {
+                "global_step": global_step,
+                "epoch": epoch,
+                "charts/nu": nu,
+                "charts/episodic_return": last_return if finished else "",
+                "charts/episodic_length": float(np.mean([n for _, n in finished])) if finished else "",
+                "charts/episodes": len(finished),
+                "eval/episodic_return": ev.get("episodic_return", ""),
+            }
+            | {f"losses/{k}": v for k, v in losses.items()}
+            | {
+                "charts/policy_std": float(np.exp(np.asarray(L.actor.log_std)).mean()),
+                "time/rollout": t_rollout,
+                "time/critic": t_critic,
+                "time/policy": t_policy,
+                "time/value": t_value,
+            }
+        )
+        host = lambda: dict(
+            epoch=epoch + 1,
+            last_return=last_return,
+            rng=rng.bit_generator.state,
+            obs=obs,
+            ep_ret=ep_ret,  # noqa: E731
+            ep_len=ep_len,
+            envs=envs.get_attr("state"),
+            eval_env=eval_env.state,
+        )
+        run.end_round(global_step, epoch, True, lambda: ((L, filled(buf)), host(), (L.actor, L.critic)))
+
+    if args.save_model:
+        run.save_model((L.actor, L.critic))
+    envs.close()
+    eval_env.close()
+
+
+# ---- run plumbing: nothing below this line changes what is learned ----
+# The same text in ppgi.py, ppgi_cv.py and ppgi_her.py. It reaches the algorithm only through Args, the range
+# tables (POSITIVE, NON_NEGATIVE, FRACTIONS), ROUND, steps_per_round, resolve_env_id, resolve_args, make_env,
+# model_like, evaluate_model and train.
+SCRIPT = os.path.basename(__file__)  # a renamed copy reports its own name
 CHECKPOINT = "checkpoint.ckpt"
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+SHOWN = ("charts/episodic_return", "charts/success_rate", "eval/episodic_return", "eval/success_rate", "charts/nu")
+
+
+class UsageError(Exception):
+    """Bad input: one line on stderr and exit code 2, with nothing written."""
 
 
 class Stopped(Exception):
-    """Training stopped before its end (a signal, or NaN/inf): one line on stderr and exit with `code`."""
+    """The run stopped before its end (a signal, or NaN/inf): one line on stderr and exit with `code`."""
 
     def __init__(self, msg, code):
         super().__init__(msg)
         self.code = code
 
 
-class Interrupts:
-    """SIGINT / SIGTERM only set `signum`: the loop finishes its epoch, writes a checkpoint and stops.
-    A second signal exits at once, keeping the last checkpoint written."""
+def check_args(args: Args) -> Args:
+    """The range tables, the script's own checks and defaults (resolve_args), then what the extras need."""
+    tables = (
+        (POSITIVE, lambda v: v > 0, "positive"),
+        (NON_NEGATIVE, lambda v: v >= 0, ">= 0"),
+        (FRACTIONS, lambda v: 0 <= v <= 1, "in [0, 1]"),
+    )
+    for names, ok, what in tables:
+        for name in names:
+            v = getattr(args, name)
+            if v is not None and not ok(v):
+                raise UsageError(f"--{name.replace('_', '-')} must be {what}, got {v}")
+    args = resolve_args(args)
+    if args.capture_video:
+        render_check(args.env_id)
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise UsageError("--track needs Weights & Biases: pip install wandb")
+    return args
 
-    def __init__(self):
-        self.signum = None
-        self.previous = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
 
-    def handle(self, signum, frame):
+def render_check(env_id):
+    """Render one frame and load the mp4 encoder in a forked child: an EGL context made in this process would
+    hang the env processes forked after it."""
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL (a GPU, or Mesa's CPU renderer); or osmesa
+    ctx = multiprocessing.get_context("fork")
+    ours, theirs = ctx.Pipe()
+
+    def child():
+        try:
+            env = make_env(env_id, render=True)()
+            env.reset(seed=0)
+            env.render()
+            env.close()
+            import imageio_ffmpeg  # noqa: F401, PLC0415 - writes the mp4 files
+
+            theirs.send("")
+        except Exception as e:
+            theirs.send(f"{type(e).__name__}: {e}".splitlines()[0])
+
+    proc = ctx.Process(target=child)
+    proc.start()
+    proc.join()
+    err = ours.recv() if ours.poll() else f"the check died with exit code {proc.exitcode}"
+    if err:
+        raise UsageError(f"--capture-video cannot render or encode (MUJOCO_GL={os.environ['MUJOCO_GL']}): {err}")
+
+
+def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
+    """num_envs envs (one: in this process, more: one process each), env i seeded seed + i. The env processes
+    ignore SIGINT/SIGTERM, which reach the whole process group: this process alone decides when to stop."""
+    fns = [make_env(env_id, render) for _ in range(num_envs)]
+    handlers = [signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS]
+    envs = (
+        gym.vector.SyncVectorEnv(fns, autoreset_mode=autoreset_mode)
+        if num_envs == 1
+        else gym.vector.AsyncVectorEnv(fns, autoreset_mode=autoreset_mode, context="fork")
+    )
+    for sig, h in zip(SIGNALS, handlers):
+        signal.signal(sig, h)
+    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
+    obs, _ = envs.reset(seed=seed)
+    return envs, obs
+
+
+def write_atomic(path, write, mode="wb"):
+    """Written beside, fsynced and renamed: a kill at any moment leaves the old file or the new one, never half."""
+    with open(f"{path}.tmp", mode) as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(f"{path}.tmp", path)
+
+
+def save_json(path, obj):
+    write_atomic(path, lambda f: json.dump(obj, f, indent=2), "w")
+
+
+def save_model(path, model):
+    write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
+
+
+def put_arrays(arrays, like):
+    """A checkpoint's arrays in the structure of `like` (a replay buffer's were saved to its filled rows)."""
+    leaves, static = eqx.partition(like, eqx.is_array_like)
+    flat, treedef = jax.tree.flatten(leaves)
+
+    def fits(a, x):
+        shape = np.shape(x)
+        return a.dtype == np.asarray(x).dtype and (
+            a.shape == shape or (a.ndim > 0 and a.shape[1:] == shape[1:] and len(a) <= shape[0])
+        )
+
+    def put(a, x):
+        if a.shape != np.shape(x):
+            a = np.concatenate([a, np.zeros((len(x) - len(a), *a.shape[1:]), a.dtype)])
+        return jnp.asarray(a) if isinstance(x, jax.Array) else a if isinstance(x, np.ndarray) else a.item()
+
+    if len(arrays) != len(flat) or not all(map(fits, arrays, flat)):
+        raise UsageError("the checkpoint's arrays do not fit this run's networks and buffer")
+    return eqx.combine(jax.tree.unflatten(treedef, list(map(put, arrays, flat))), static)
+
+
+class Run:
+    """A run folder (config.json, progress.csv, TensorBoard events, checkpoint, models/, videos/), the progress
+    bar, SIGINT/SIGTERM and the NaN guard. train() calls begin, check_finite, save_video, log, end_round and
+    save_model."""
+
+    def __init__(self, args: Args, run_dir=None, saved=None):
+        self.args, self.saved, self.signum = args, saved, None
+        self.writer = self.csv = self.bar = self.previous = self.wandb = None
+        if run_dir is None:
+            name = f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"  # no module:
+            run_dir = os.path.join("runs", name)
+            try:
+                os.makedirs(run_dir)
+                save_json(
+                    os.path.join(run_dir, "config.json"),
+                    asdict(args) | dict(script=SCRIPT, steps_per_round=steps_per_round(args)),
+                )
+            except OSError as e:
+                raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
+        self.dir, self.path = run_dir, os.path.join(run_dir, CHECKPOINT)
+        self.step = saved["global_step"] if saved else 0
+        self.ckpt_step = saved["global_step"] if saved else None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.previous:
+            for sig, h in self.previous.items():
+                signal.signal(sig, h)
+        for x in (self.bar, self.writer, self.csv):
+            if x is not None:
+                x.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+    def begin(self, total_steps, like):
+        """Open the logs and the progress bar and take over SIGINT/SIGTERM. Resuming, return the checkpoint's
+        (tree shaped like `like`, host state) and cut progress.csv back to the checkpoint; else None."""
+        a, s, self.total = self.args, self.saved, total_steps
+        restored = (put_arrays(s["arrays"], like), s["host"]) if s else None
+        csv_path = os.path.join(self.dir, "progress.csv")
+        if s:
+            os.truncate(csv_path, s["progress_bytes"])  # rows logged after the checkpoint are redone, identically
+        if a.track:
+            import wandb  # noqa: PLC0415 - optional: checked in check_args
+
+            name, self.wandb = os.path.basename(self.dir), wandb
+            wandb.init(
+                project=a.wandb_project_name,
+                entity=a.wandb_entity,
+                sync_tensorboard=True,
+                config=asdict(a),
+                name=name,
+                id=name,
+                resume="allow",
+                save_code=True,
+            )
+        self.writer = SummaryWriter(self.dir, purge_step=self.step + 1 if s else None)  # drop events past it
+        if not s:
+            self.writer.add_text(
+                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(a).items())
+            )
+        self.csv = open(csv_path, "a" if s else "w", newline="")
+        self.columns = s["columns"] if s else None
+        self.rows = csv.DictWriter(self.csv, self.columns) if s else None
+        n = steps_per_round(a)
+        print(
+            f"{a.env_id}: {total_steps // n} {ROUND}s x {n} steps, {a.num_envs} envs, nu={a.nu}, run folder "
+            f"{self.dir}" + (f", resumed at step {self.step}" if s else ""),
+            file=sys.stderr,
+        )
+        self.bar = tqdm(
+            total=total_steps, initial=self.step, unit="step", disable=not sys.stderr.isatty(), dynamic_ncols=True
+        )
+        self.previous = {sig: signal.signal(sig, self.on_signal) for sig in SIGNALS}
+        self.start = time.time() - (s["elapsed"] if s else 0.0)
+        return restored
+
+    def on_signal(self, signum, frame):
+        """The first SIGINT/SIGTERM stops the run at the end of this round, after a checkpoint; a second at once."""
         if self.signum is not None:
-            print(f"{SCRIPT}: second {signal.Signals(signum).name}: stopped at once; the last checkpoint is kept",
-                  file=sys.stderr)
+            print(
+                f"{SCRIPT}: second {signal.Signals(signum).name}: stopped at once; the last checkpoint is kept",
+                file=sys.stderr,
+            )
             os._exit(128 + signum)
         self.signum = signum
 
-    def restore(self):
-        for sig, h in self.previous.items():
-            signal.signal(sig, h)
+    def where(self, step):
+        return f"at step {step} ({ROUND} {step // steps_per_round(self.args) - 1})"
+
+    def check_finite(self, step, named):
+        """A NaN or inf stops the run before its round is logged or checkpointed: the last checkpoint stays good."""
+        for name, x in named.items():
+            if not all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(eqx.filter(x, eqx.is_array_like))):
+                kept = (
+                    f"the last good checkpoint is {self.path} (step {self.ckpt_step})"
+                    if self.ckpt_step
+                    else "no checkpoint was written"
+                )
+                raise Stopped(
+                    f"error: NaN or inf in the {name} {self.where(step)}; stopped, nothing saved from "
+                    f"this {ROUND}; {kept}",
+                    1,
+                )
+
+    def save_video(self, frames, step, fps):
+        if not frames:
+            return
+        import imageio  # noqa: PLC0415 - only --capture-video writes videos
+
+        os.makedirs(os.path.join(self.dir, "videos"), exist_ok=True)
+        path = os.path.join(self.dir, "videos", f"eval_{step:09d}.mp4")
+        with warnings.catch_warnings():  # ffmpeg starts by fork + exec, which JAX's fork warning cannot tell apart
+            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+            imageio.mimwrite(f"{path}.tmp.mp4", frames, fps=fps)
+        os.replace(f"{path}.tmp.mp4", path)
+
+    def log(self, row):
+        """One row of progress.csv and of TensorBoard scalars (the keys with a slash), and the progress bar."""
+        wall = time.time() - self.start
+        row = row | {"wall_time": round(wall, 3), "charts/SPS": int(row["global_step"] / wall)}
+        for k, v in row.items():
+            if "/" in k and v != "":
+                self.writer.add_scalar(k, v, row["global_step"])
+        if self.rows is None:
+            self.columns = list(row)
+            self.rows = csv.DictWriter(self.csv, self.columns)
+            self.rows.writeheader()
+        self.rows.writerow(row)
+        self.csv.flush()
+        self.bar.update(row["global_step"] - self.step)
+        self.step = row["global_step"]
+        shown = {k: row[k] for k in SHOWN if row.get(k, "") != ""}
+        self.bar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in shown.items()} | {"SPS": row["charts/SPS"]})
+        if self.bar.disable and any(k.startswith("eval/") and v != "" for k, v in row.items()):
+            print(
+                f"{ROUND} {self.step // steps_per_round(self.args) - 1} step {self.step}: "
+                + " ".join(f"{k}={v:.3f}" for k, v in shown.items())
+                + f" SPS={row['charts/SPS']}",
+                file=sys.stderr,
+            )
+
+    def end_round(self, step, epoch, epoch_end, snapshot):
+        """Checkpoint every checkpoint-every epochs, at the end, and on SIGINT/SIGTERM, which then stops the run.
+        `snapshot()` gives (tree of arrays, host state, model) only when a checkpoint is written."""
+        every, last = self.args.checkpoint_every, step >= self.total
+        if self.signum or (every and (last or (epoch_end and (epoch + 1) % every == 0))):
+            tree, host, model = snapshot()
+            state = dict(
+                script=SCRIPT,
+                config=asdict(self.args),
+                global_step=step,
+                elapsed=time.time() - self.start,
+                progress_bytes=os.path.getsize(self.csv.name),
+                columns=self.columns,
+                host=host,
+                arrays=[np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))],
+            )
+            write_atomic(self.path, lambda f: pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL))
+            self.ckpt_step = step
+            if self.args.keep_checkpoints:
+                os.makedirs(os.path.join(self.dir, "models"), exist_ok=True)
+                save_model(os.path.join(self.dir, "models", f"model_{step:09d}.eqx"), model)
+        if self.signum and not last:
+            raise Stopped(
+                f"{signal.Signals(self.signum).name} {self.where(step)}: checkpoint written; resume with: "
+                f"python {SCRIPT} --resume {self.dir}",
+                128 + self.signum,
+            )
+
+    def save_model(self, model):
+        """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
+        path = os.path.join(self.dir, "model.eqx")
+        save_model(path, model)
+        a = self.args
+        result = evaluate_model(a.env_id, model, a.seed, a.n_eval_episodes)
+        save_json(path[:-4] + ".json", dict(seed=a.seed, n_eval_episodes=a.n_eval_episodes) | result)
+        print(f"model saved to {path}", file=sys.stderr)
 
 
-def save_checkpoint(path, header, learner, buf: Buffer, env_states):
-    """Everything a run needs to continue bit for bit, in one file replaced atomically (written beside,
-    fsynced, renamed: a kill at any moment leaves the previous checkpoint or the new one, never half of one).
-    Layout: a JSON header line, then .npy records: the learner's arrays in leaf order, the filled rows of B
-    and the pickled env states."""
-    n = int(buf.size)
-    arrays = [np.asarray(x) for x in jax.tree_util.tree_leaves(eqx.filter(learner, eqx.is_array))]
-    arrays += [np.asarray(x)[:n] for x in buf.data]
-    arrays.append(np.frombuffer(pickle.dumps(env_states), np.uint8))
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        f.write(json.dumps(header | dict(script=SCRIPT, n_arrays=len(arrays), buffer_ptr=int(buf.ptr),
-                                         buffer_size=n)).encode() + b"\n")
-        for a in arrays:
-            np.save(f, a, allow_pickle=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def read_checkpoint(path):
-    """The header and the arrays of a checkpoint file; a truncated or foreign file is one clear line."""
+def read_config(run_dir) -> dict:
+    """A run folder's config.json, which must be a run of this script."""
+    path = os.path.join(run_dir, "config.json")
     try:
-        with open(path, "rb") as f:
-            header = json.loads(f.readline())
-            arrays = [np.load(f, allow_pickle=False) for _ in range(header["n_arrays"])]
-        return header, arrays
-    except (OSError, ValueError, KeyError, TypeError, EOFError):
-        raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
-
-
-def restore_checkpoint(header, arrays, learner, buf: Buffer):
-    """Put the checkpoint's arrays into the fresh learner and buffer (same shapes, or one clear line)."""
-    params, static = eqx.partition(learner, eqx.is_array)
-    like, treedef = jax.tree_util.tree_flatten(params)
-    n, k = header["buffer_size"], len(like)
-    ok = len(arrays) == k + len(buf.data) + 1 and all(
-        a.shape == x.shape and a.dtype == x.dtype for a, x in zip(arrays[:k], like)) and all(
-        a.shape == (n, *x.shape[1:]) for a, x in zip(arrays[k:-1], buf.data)) and n <= buf.data.reward.shape[0]
-    if not ok:
-        raise UsageError("the checkpoint's arrays do not fit this run's networks and buffer")
-    learner = eqx.combine(jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a) if isinstance(x, jax.Array) else a
-                                                            for a, x in zip(arrays[:k], like)]), static)
-    data = Transition(*(x.at[:n].set(a) for x, a in zip(buf.data, arrays[k:-1])))
-    return learner, Buffer(data, jnp.int32(header["buffer_ptr"]), jnp.int32(n)), pickle.loads(arrays[-1].tobytes())
+        with open(path) as f:
+            cfg = json.load(f)
+        if cfg["script"] == SCRIPT and "env_id" in cfg:
+            return cfg
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
 
 
 def load_run(args: Args, argv):
@@ -678,79 +1096,33 @@ def load_run(args: Args, argv):
     path = os.path.join(run_dir, CHECKPOINT)
     if not os.path.isfile(path):
         raise UsageError(f"no checkpoint in {run_dir}: nothing to resume (see --checkpoint-every)")
-    header, arrays = read_checkpoint(path)
-    if header.get("script") != SCRIPT:
-        raise UsageError(f"{path} was written by {header.get('script')}, not {SCRIPT}")
-    theirs = header.get("config", {})
+    try:
+        with open(path, "rb") as f:
+            saved = pickle.load(f)  # it holds pickled MjData: load only checkpoints you trust, as any pickle
+        script, theirs = saved["script"], saved["config"]
+    except Exception:
+        raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
+    if script != SCRIPT:
+        raise UsageError(f"{path} was written by {script}, not {SCRIPT}")
     for k in (f.name for f in fields(Args)):
         if theirs.get(k) != cfg[k]:
-            raise UsageError(f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, "
-                             f"config.json says {cfg[k]!r}")
-    args = resolve_args(Args(**{f.name: cfg[f.name] for f in fields(Args)}))
-    if header["global_step"] >= args.total_timesteps // args.steps_per_epoch * args.steps_per_epoch:
-        raise UsageError(f"{run_dir} has finished ({header['global_step']} steps); nothing to resume")
-    return args, run_dir, (header, arrays)
-
-
-def first_nonfinite(named: dict):
-    """The name of the first quantity (a number or a pytree of arrays) holding a NaN or inf, else None."""
-    for name, x in named.items():
-        for leaf in jax.tree_util.tree_leaves(x):
-            if isinstance(leaf, (float, np.ndarray, jax.Array)) and not np.isfinite(leaf).all():
-                return name
-    return None
-
-
-def truncate_progress(path, step):
-    """A resumed run continues the interrupted one's progress.csv: rows logged after the checkpoint's step
-    are dropped (the run redoes them, identically). Returns the columns, or None if nothing was logged."""
-    if not os.path.isfile(path):
-        return None
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    if not rows:
-        return None
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", newline="") as f:
-        csv.writer(f).writerows([rows[0]] + [r for r in rows[1:] if int(r[0]) <= step])
-    os.replace(tmp, path)
-    return rows[0]
-
-
-def save_json(path, obj):
-    with open(f"{path}.tmp", "w") as f:
-        json.dump({k: v.item() if isinstance(v, np.generic) else v for k, v in obj.items()}, f, indent=2)
-    os.replace(f"{path}.tmp", path)
-
-
-def write_video(path, frames, fps):
-    import imageio  # noqa: PLC0415 - only --capture-video writes videos
-    tmp = f"{path}.tmp.mp4"
-    with warnings.catch_warnings():  # ffmpeg starts by fork + exec, which JAX's fork warning cannot tell apart
-        warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-        imageio.mimwrite(tmp, frames, fps=fps)
-    os.replace(tmp, path)
-
-
-def read_config(run_dir) -> dict:
-    """A run folder's config.json, which must be a run of this script."""
-    path = os.path.join(run_dir, "config.json")
-    try:
-        with open(path) as f:
-            cfg = json.load(f)
-        if cfg["script"] == SCRIPT and "env_id" in cfg:
-            return cfg
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
-    raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
+            raise UsageError(
+                f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, config.json says {cfg[k]!r}"
+            )
+    args = check_args(Args(**{f.name: cfg[f.name] for f in fields(Args)}))
+    n = steps_per_round(args)
+    if saved["global_step"] >= args.total_timesteps // n * n:
+        raise UsageError(f"{run_dir} has finished ({saved['global_step']} steps); nothing to resume")
+    return args, run_dir, saved
 
 
 def evaluate_saved(args: Args):
-    """--eval-model: rebuild the networks from the run's config.json, load the weights and evaluate."""
+    """--eval-model PATH: the saved model of a run (its config.json beside it) evaluated with --seed."""
     path = args.eval_model
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
-    check_positive(args, ("n_eval_episodes", "num_envs"))
+    if not args.n_eval_episodes > 0:
+        raise UsageError(f"--n-eval-episodes must be positive, got {args.n_eval_episodes}")
     folder = os.path.dirname(os.path.abspath(path))  # the run folder, or its models/ (--keep-checkpoints)
     cfg = read_config(os.path.dirname(folder) if os.path.basename(folder) == "models" else folder)
     try:  # the evaluation written at save time (model.json), if it used the same seed and episodes
@@ -759,229 +1131,29 @@ def evaluate_saved(args: Args):
         saved = saved if (saved["seed"], saved["n_eval_episodes"]) == (args.seed, args.n_eval_episodes) else {}
     except (OSError, ValueError, KeyError, TypeError):
         saved = {}
-    env_id = cfg["env_id"]
-    env = gym.make(resolve_env_id(env_id))
-    env.reset(seed=args.seed)
-    actor, critic, _ = build_models(env.observation_space.shape[0], env.action_space.shape[0], 0.0,
-                                    jax.random.PRNGKey(0))
+    env_id = resolve_env_id(cfg["env_id"])
     try:
-        actor, critic = eqx.tree_deserialise_leaves(path, (actor, critic))
+        model = eqx.tree_deserialise_leaves(path, model_like(env_id))
     except Exception as e:  # a truncated or foreign file
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
-    res = evaluate(env, actor, args.n_eval_episodes)
-    env.close()
-    print(f"{env_id} {path}: episodic_return={res['episodic_return']:.2f} "
-          f"episodic_length={res['episodic_length']:.1f} over {args.n_eval_episodes} episodes"
-          + (f" (at save time, same seeds: episodic_return={saved['episodic_return']:.2f})" if saved else ""))
-    return res
+    result = evaluate_model(env_id, model, args.seed, args.n_eval_episodes)
+    text = lambda r: " ".join(f"{k}={r[k]:.3f}" for k in result)  # noqa: E731
+    print(
+        f"{env_id} {path}: {text(result)} over {args.n_eval_episodes} episodes"
+        + (f" (at save time, same seeds: {text(saved)})" if saved else "")
+    )
+    return result
 
 
-# ---------------------------------------------------------------- training loop (Algorithm 2)
-def train(args: Args, run_dir=None, checkpoint=None):
-    """Algorithm 2 in a new run folder, or, with `run_dir` and `checkpoint` (from load_run), the continuation
-    of an interrupted run in its own folder, bit for bit."""
-    S = args.steps_per_epoch // args.num_envs  # vector steps per epoch
-    num_epochs = args.total_timesteps // args.steps_per_epoch
-    if run_dir is None:
-        run_name = f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"  # no module: prefix
-        run_dir = os.path.join("runs", run_name)
-        try:
-            os.makedirs(run_dir)
-            with open(os.path.join(run_dir, "config.json"), "w") as f:
-                json.dump(asdict(args) | dict(script=SCRIPT), f, indent=2)
-        except OSError as e:
-            raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
-    ckpt_path = os.path.join(run_dir, CHECKPOINT)
-
-    envs, obs = make_vector_env(args.env_id, args.num_envs, args.seed)  # fork before JAX starts threads
-    eval_env = make_env(args.env_id, render=args.capture_video)()
-    eval_env.reset(seed=args.seed + 10_000)
-    od, ad = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    rng = np.random.default_rng(args.seed)
-    key, model_key = jax.random.split(jax.random.PRNGKey(args.seed))
-    actor, critic, value = build_models(od, ad, args.log_std_init, model_key)
-    pi_opt, q_opt, v_opt = optax.adam(args.policy_lr), optax.adam(args.critic_lr), optax.adam(args.vf_lr)
-    pi_state, q_state, v_state = (o.init(eqx.filter(m, eqx.is_array)) for o, m in
-                                  ((pi_opt, actor), (q_opt, critic), (v_opt, value)))
-    learner = (actor, critic, critic, value, pi_state, q_state, v_state, key)  # critic twice: the target starts equal
-    buf = buffer_init(args.buffer_size, od, ad)
-    print(f"replay buffer: {sum(x.nbytes for x in buf.data) / 2**20:.1f} MiB for {args.buffer_size} transitions",
-          file=sys.stderr)  # allocated in full here: its size never changes during the run
-    ep_ret, ep_len, finished = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64), []
-    start_epoch, global_step, elapsed, last_return, ckpt_step = 0, 0, 0.0, float("nan"), None
-    if checkpoint is not None:
-        header, arrays = checkpoint
-        learner, buf, env_states = restore_checkpoint(header, arrays, learner, buf)
-        envs.set_attr("state", env_states["train"])
-        eval_env.state = env_states["eval"]
-        rng.bit_generator.state = header["rng"]
-        obs, ep_ret, ep_len = (np.asarray(header[k], dt) for k, dt in (("obs", np.float32), ("ep_ret", np.float64),
-                                                                       ("ep_len", np.int64)))
-        start_epoch, global_step, elapsed, last_return = (header[k] for k in ("epoch", "global_step", "elapsed",
-                                                                              "last_return"))
-        ckpt_step = global_step
-    actor, critic, critic_target, value, pi_state, q_state, v_state, key = learner
-
-    if args.track:
-        import wandb  # noqa: PLC0415 - optional; checked in resolve_args
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=asdict(args), name=os.path.basename(run_dir), id=os.path.basename(run_dir),
-                   resume="allow", save_code=True)
-    from tensorboardX import SummaryWriter  # noqa: PLC0415 - only a training run writes events
-    from tqdm import tqdm  # noqa: PLC0415
-    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint else None)  # drop events past the checkpoint
-    if checkpoint is None:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
-    columns = truncate_progress(os.path.join(run_dir, "progress.csv"), global_step) if checkpoint else None
-    csv_file = open(os.path.join(run_dir, "progress.csv"), "a" if columns else "w", newline="")
-    csv_writer = csv.DictWriter(csv_file, fieldnames=columns) if columns else None
-    print(f"{args.env_id}: {num_epochs} epochs x {args.steps_per_epoch} steps, {args.num_envs} envs, nu={args.nu}, "
-          f"run folder {run_dir}" + (f", resumed at step {global_step}" if checkpoint else ""), file=sys.stderr)
-    bar = tqdm(total=num_epochs * args.steps_per_epoch, initial=global_step, unit="step",
-               disable=not sys.stderr.isatty(), dynamic_ncols=True)
-    interrupts = Interrupts()
-    start = time.time() - elapsed
-    try:
-        for epoch in range(start_epoch, num_epochs):
-            nu = nu_at(epoch, args)
-            t0 = time.time()
-            n_done = len(finished)
-            d, obs = collect(envs, make_policy(actor, rng), obs, S, ep_ret, ep_len, finished)  # Alg. 2 line 8
-            global_step += args.steps_per_epoch
-            t_rollout = time.time() - t0
-
-            flat = lambda x: x.reshape(S * args.num_envs, *x.shape[2:])
-            buf = buffer_add(buf, Transition(flat(d.obs), flat(d.action_exec), flat(d.reward), flat(d.next_obs),
-                                             flat(d.terminated)))  # Alg. 2 line 9
-            t0 = time.time()
-            key, kq, kp, kc = jax.random.split(key, 4)
-            critic, critic_target, q_state, qf_loss = critic_phase(critic, critic_target, q_state, actor, buf, kq,
-                                                                   args.critic_iters, args.batch_size, args.gamma,
-                                                                   args.polyak, q_opt)
-            qf_loss = float(qf_loss)
-            t_critic = time.time() - t0
-
-            t0 = time.time()
-            adv, ret = advantages(value, d, args.gamma, args.gae_lambda)
-            nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
-            # Alg. 2 lines 12-16 in SPEC's order: A_hat is normalised over D, then A_w (reward units) is subtracted.
-            # The two are in different units, so Eq. 35's cancellation against the b = 1 Q term is only approximate.
-            a_w = control_variate(critic, actor, flat(d.obs), flat(d.action), kc, args.cv_samples)
-            data = OnPolicyBatch(flat(d.obs), flat(d.action), adv - a_w)  # Alg. 2 line 16: l = A_hat - A_w, b = 1
-            actor, pi_state, pstats = policy_phase(actor, pi_state, critic, data, buf, kp, nu_j, jnp.float32(1.0),
-                                                   args.pi_iters, args.policy_batch_size, args.eta == "recent",
-                                                   args.clip_coef, args.target_kl, pi_opt)
-            pstats = {k: float(v) for k, v in pstats.items()}
-            t_policy = time.time() - t0
-
-            t0 = time.time()
-            value, v_state, v_loss = value_phase(value, v_state, data.obs, ret, args.v_iters, v_opt)
-            v_loss = float(v_loss)
-            t_value = time.time() - t0
-
-            # A NaN or inf stops the run before it is logged or checkpointed: the last checkpoint stays good.
-            bad = first_nonfinite({"observations": d.next_obs, "rewards": d.reward, "critic loss": qf_loss,
-                                   "policy loss": pstats["policy_loss"], "value loss": v_loss,
-                                   "critic parameters": critic, "policy parameters": actor, "value parameters": value})
-            if bad:
-                kept = f"the last good checkpoint is {ckpt_path} (step {ckpt_step})" if ckpt_step else "no checkpoint was written"
-                raise Stopped(f"error: NaN or inf in the {bad} at step {global_step} (epoch {epoch}); "
-                              f"stopped, nothing saved from this epoch; {kept}", 1)
-
-            is_eval = epoch == num_epochs - 1 or (args.eval_every and (epoch + 1) % args.eval_every == 0)
-            frames = [] if is_eval and args.capture_video else None
-            ev = evaluate(eval_env, actor, args.n_eval_episodes, frames) if is_eval else {}
-            if frames:
-                os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
-                write_video(os.path.join(run_dir, "videos", f"eval_{global_step:09d}.mp4"), frames,
-                            eval_env.metadata["render_fps"])
-            new = finished[n_done:]
-            if new:
-                last_return = float(np.mean([r for r, _ in new]))
-            sps = global_step / (time.time() - start)
-            row = {"global_step": global_step, "epoch": epoch, "wall_time": round(time.time() - start, 3),
-                   "charts/nu": nu, "charts/episodic_return": last_return if new else "",
-                   "charts/episodic_length": float(np.mean([n for _, n in new])) if new else "",
-                   "charts/episodes": len(new),
-                   "eval/episodic_return": ev.get("episodic_return", ""),
-                   "losses/qf_loss": qf_loss, "losses/cv_abs_mean": float(jnp.abs(a_w).mean()),
-                   "losses/value_loss": v_loss,
-                   **{f"losses/{k}": v for k, v in pstats.items()},
-                   "charts/policy_std": float(np.exp(np.asarray(actor.log_std)).mean()), "charts/SPS": int(sps),
-                   "time/rollout": t_rollout, "time/critic": t_critic, "time/policy": t_policy, "time/value": t_value}
-            for k, v in row.items():
-                if k not in ("global_step", "epoch", "wall_time") and v != "":
-                    writer.add_scalar(k, v, global_step)
-            if csv_writer is None:
-                csv_writer = csv.DictWriter(csv_file, fieldnames=list(row))
-                csv_writer.writeheader()
-            csv_writer.writerow(row)
-            csv_file.flush()
-            bar.update(args.steps_per_epoch)
-            bar.set_postfix(dict(SPS=int(sps), ret=f"{last_return:.1f}", nu=nu))
-            if bar.disable and (is_eval or epoch % 10 == 0):
-                print(f"epoch {epoch} step {global_step}: charts/episodic_return={last_return:.1f} "
-                      + (f"eval/episodic_return={ev['episodic_return']:.1f} " if ev else "") + f"SPS={int(sps)}",
-                      file=sys.stderr)
-
-            last = epoch == num_epochs - 1
-            if interrupts.signum or (args.checkpoint_every and ((epoch + 1) % args.checkpoint_every == 0 or last)):
-                learner = (actor, critic, critic_target, value, pi_state, q_state, v_state, key)
-                header = dict(config=asdict(args), global_step=global_step, epoch=epoch + 1,
-                              elapsed=time.time() - start, last_return=last_return, rng=rng.bit_generator.state,
-                              obs=obs.tolist(), ep_ret=ep_ret.tolist(), ep_len=ep_len.tolist())
-                save_checkpoint(ckpt_path, header, learner, buf,
-                                dict(train=envs.get_attr("state"), eval=eval_env.state))
-                ckpt_step = global_step
-                if args.keep_checkpoints:
-                    os.makedirs(os.path.join(run_dir, "models"), exist_ok=True)
-                    save_model(os.path.join(run_dir, "models", f"model_{global_step:09d}.eqx"), actor, critic)
-            if interrupts.signum and not last:
-                name = signal.Signals(interrupts.signum).name
-                raise Stopped(f"{name} at step {global_step} (epoch {epoch}): checkpoint written; "
-                              f"resume with: python {SCRIPT} --resume {run_dir}", 128 + interrupts.signum)
-
-        if args.save_model:
-            path = os.path.join(run_dir, "model.eqx")
-            save_model(path, actor, critic)
-            eval_env.reset(seed=args.seed)  # the evaluation that --eval-model repeats, to the bit, in a fresh process
-            save_json(path[:-4] + ".json", dict(seed=args.seed, n_eval_episodes=args.n_eval_episodes)
-                      | evaluate(eval_env, actor, args.n_eval_episodes))
-            print(f"model saved to {path}", file=sys.stderr)
-    finally:
-        interrupts.restore()
-        bar.close()
-        writer.close()
-        csv_file.close()
-        envs.close()
-        eval_env.close()
-        if args.track:
-            wandb.finish()
-    return run_dir
-
-
-def parse_args(argv=None) -> Args:
-    """tyro's parser, with its boxed error message condensed to one line on stderr."""
-    err = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(err):
-            return tyro.cli(Args, args=argv)
-    except SystemExit as e:
-        if e.code:
-            lines = [ln.strip("│╭╮╰╯─ ") for ln in err.getvalue().splitlines()[1:]]
-            msg = " ".join(ln for ln in lines[:next((i for i, ln in enumerate(lines) if ln.startswith("──") or not ln), len(lines))])
-            print(f"{SCRIPT}: error: {msg}", file=sys.stderr)
-        raise
-
-
-def main(argv=None):
-    args = parse_args(argv)
+def main():
+    args = tyro.cli(Args)
     try:
         if args.eval_model:
-            return evaluate_saved(args)
-        if args.resume:
-            return train(*load_run(args, sys.argv[1:] if argv is None else argv))
-        return train(resolve_args(args))
+            evaluate_saved(args)
+            return
+        args, run_dir, saved = load_run(args, sys.argv[1:]) if args.resume else (check_args(args), None, None)
+        with Run(args, run_dir, saved) as run:
+            train(args, run)
     except UsageError as e:
         print(f"{SCRIPT}: error: {e}", file=sys.stderr)
         sys.exit(2)
