@@ -16,6 +16,7 @@ Usage: python ppgi.py --env-id HalfCheetah-v5 --nu 0.2
 """
 
 import atexit
+import contextlib
 import csv
 import importlib.util
 import json
@@ -29,7 +30,7 @@ import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Literal, NamedTuple, Optional
+from typing import Literal, NamedTuple
 
 import equinox as eqx
 import gymnasium as gym
@@ -39,11 +40,12 @@ import mujoco
 import numpy as np
 import optax
 import tyro
+from jax import lax
 from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
 
-@dataclass
+@dataclass(frozen=True)  # hashable: the jitted kernels take it as a static argument
 class Args:
     exp_name: str = "ppgi"
     """the name of this experiment (part of the run folder's name)"""
@@ -54,13 +56,13 @@ class Args:
     InvertedDoublePendulum (older versions run as -v5)"""
     total_timesteps: int = 1_000_000
     """total environment steps of training (whole epochs: rounded down to a multiple of steps-per-epoch)"""
-    num_envs: Optional[int] = None
+    num_envs: int | None = None
     """env processes stepped in parallel; default: the largest divisor of steps-per-epoch <= CPU count"""
     save_model: bool = False
     """save policy and critic to the run folder (`model.eqx`) at the end"""
-    eval_model: Optional[str] = None
+    eval_model: str | None = None
     """path of a saved `model.eqx`: evaluate it (deterministic mean action) and exit without training"""
-    resume: Optional[str] = None
+    resume: str | None = None
     """folder of an interrupted run: continue it from its checkpoint, with that folder's config.json"""
     checkpoint_every: int = 25
     """epochs between checkpoints (about a minute of training); each replaces the last; 0: only when stopped"""
@@ -72,13 +74,13 @@ class Args:
     """log to Weights & Biases (`pip install wandb`), CleanRL-style: the TensorBoard scalars are synced"""
     wandb_project_name: str = "ppgi"
     """the W&B project"""
-    wandb_entity: Optional[str] = None
+    wandb_entity: str | None = None
     """the W&B team or user; default: yours"""
 
     # Algorithm 2
     nu: float = 0.2
     """interpolation nu in [0, 1] (0 = PPO; Sec. 6.2.1 found 0.2 best)"""
-    nu_end: Optional[float] = None
+    nu_end: float | None = None
     """nu annealing (Sec. 6.3.5): if set, hold nu for nu-hold-epochs, then step it toward nu-end"""
     nu_hold_epochs: int = 100
     """annealing: epochs at the start value of nu"""
@@ -126,17 +128,12 @@ class Args:
     """epochs between two evaluations (0: only at the end)"""
 
 
-POSITIVE = (  # range tables, checked before anything else
-    "total_timesteps steps_per_epoch buffer_size critic_iters batch_size policy_batch_size pi_iters v_iters"
-    " n_eval_episodes nu_step_every num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step"
-).split()
-NON_NEGATIVE = ("eval_every", "checkpoint_every")
-FRACTIONS = ("nu", "nu_end", "gamma", "gae_lambda", "polyak")
-ROUND = "epoch"  # one update round of Alg. 2
-
-
-def steps_per_round(args: Args) -> int:
-    return args.steps_per_epoch
+# Range tables (checked first), and the update round of Alg. 2
+POSITIVE = """total_timesteps steps_per_epoch buffer_size critic_iters batch_size policy_batch_size pi_iters v_iters
+    n_eval_episodes nu_step_every num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step""".split()
+NON_NEGATIVE, FRACTIONS = ["eval_every", "checkpoint_every"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
+ROUND = "epoch"
+steps_per_round = lambda args: args.steps_per_epoch
 
 
 def resolve_args(args: Args) -> Args:
@@ -144,15 +141,12 @@ def resolve_args(args: Args) -> Args:
     env_id = resolve_env_id(args.env_id)
     S = args.steps_per_epoch
     num_envs = args.num_envs or max(d for d in range(1, min(S, os.cpu_count() or 1) + 1) if S % d == 0)
-    for ok, msg in (
-        (S % num_envs == 0, f"--steps-per-epoch ({S}) must be a multiple of --num-envs ({num_envs})"),
-        (
-            args.total_timesteps >= S,
-            f"--total-timesteps {args.total_timesteps} is below one epoch; the minimum is steps-per-epoch = {S}",
-        ),
-        (args.buffer_size >= S, f"--buffer-size {args.buffer_size} must hold one epoch ({S} transitions)"),
-    ):
-        if not ok:
+    for bad, msg in [
+        (S % num_envs, f"--steps-per-epoch ({S}) must be a multiple of --num-envs ({num_envs})"),
+        (args.total_timesteps < S, f"--total-timesteps {args.total_timesteps} is below one epoch ({S} steps)"),
+        (args.buffer_size < S, f"--buffer-size {args.buffer_size} must hold one epoch ({S} transitions)"),
+    ]:
+        if bad:
             raise UsageError(msg)
     return replace(args, env_id=env_id, num_envs=num_envs)
 
@@ -188,35 +182,9 @@ def resolve_env_id(env_id: str) -> str:
     return module + spec.id  # the module stays: a resumed run or --eval-model imports it again
 
 
-class Resumable(gym.Wrapper):
-    """An env whose whole state reads and writes as `state`: MuJoCo's MjData (positions, velocities, warm start,
-    derived quantities), the time-limit counter and the env's RNG, so that a resumed run continues bit for bit.
-    Vector envs reach it with get_attr / set_attr."""
-
-    @property
-    def state(self):
-        u = self.env.unwrapped
-        return dict(
-            data=u.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=u.np_random.bit_generator.state
-        )
-
-    @state.setter
-    def state(self, s):
-        u = self.env.unwrapped
-        mujoco.mj_copyData(u.data, u.model, s["data"])
-        self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
-        u.np_random.bit_generator.state = s["rng"]
-
-
-VIDEO_SIZE = 240  # pixels; CPU rendering (EGL on Mesa) costs ~25 ms a frame at this size, ~100 ms at 480
-
-
 def make_env(env_id: str, render=False):
-    def thunk():
-        kw = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
-        return Resumable(gym.make(env_id, **kw))
-
-    return thunk
+    kw = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
+    return lambda: Resumable(gym.make(env_id, **kw))  # Resumable: checkpoints hold the env's whole state
 
 
 # ---------------------------------------------------------------- networks
@@ -232,6 +200,10 @@ class Actor(eqx.Module):
 
     def __call__(self, x):
         return jax.vmap(self.mean)(x)
+
+    def log_prob(self, x, a):
+        mu, log_std = self(x), self.log_std
+        return jnp.sum(-0.5 * ((a - mu) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi), -1)
 
 
 class Critic(eqx.Module):
@@ -263,11 +235,6 @@ def build_models(obs_dim, act_dim, policy_std, key):
     return Actor(obs_dim, act_dim, policy_std, ka), Critic(obs_dim, act_dim, kc), Value(obs_dim, kv)
 
 
-def log_prob(actor, x, a):
-    mu, log_std = actor(x), actor.log_std
-    return jnp.sum(-0.5 * ((a - mu) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi), -1)
-
-
 # ---------------------------------------------------------------- rollouts (Alg. 2 line 8) and evaluation
 class Rollout(NamedTuple):
     """D, time-major [S, N, ...] for S vector steps of N envs."""
@@ -287,7 +254,7 @@ def collect(envs, policy, obs, S, ep_ret, ep_len):
     ep_ret / ep_len carry the running episodes across epochs."""
     n, obs_dim = obs.shape
     act_dim, low, high = envs.single_action_space.shape[0], envs.single_action_space.low, envs.single_action_space.high
-    f32 = lambda *shape: np.zeros((S, n, *shape), np.float32)  # noqa: E731
+    f32 = lambda *shape: np.zeros((S, n, *shape), np.float32)
     d, finished = Rollout(f32(obs_dim), f32(act_dim), f32(act_dim), f32(), f32(obs_dim), f32(), f32()), []
     for t in range(S):
         d.obs[t] = obs
@@ -360,12 +327,10 @@ def model_like(env_id):
 
 
 def evaluate_model(env_id, model, seed, n_episodes):
-    """A saved model's evaluation on an env of its own seeded `seed`: --save-model records it, --eval-model repeats it."""
+    """Evaluation on an env of its own seeded `seed`: what --save-model records and --eval-model repeats."""
     env = make_env(env_id)()
     env.reset(seed=seed)
-    result = evaluate(env, model[0], n_episodes)
-    env.close()
-    return result
+    return evaluate(env, model[0], n_episodes)
 
 
 # ---------------------------------------------------------------- replay buffer B, kept on the device
@@ -384,7 +349,7 @@ class Buffer(NamedTuple):
 
 
 def buffer_init(capacity, obs_dim, act_dim) -> Buffer:
-    z = lambda *shape: jnp.zeros((capacity, *shape), jnp.float32)  # noqa: E731
+    z = lambda *shape: jnp.zeros((capacity, *shape), jnp.float32)
     return Buffer(Transition(z(obs_dim), z(act_dim), z(), z(obs_dim), z()), jnp.int32(0), jnp.int32(0))
 
 
@@ -411,14 +376,6 @@ def sample_indices(key, buf: Buffer, n, recent=False):
 
 
 # ---------------------------------------------------------------- critic Q_w (Alg. 2 lines 10-11)
-def tree_where(cond, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
-
-
-def q_loss(critic, x, a, y):
-    return jnp.mean((critic(x, a) - y) ** 2)  # Eq. 27
-
-
 def q_target(critic_target, actor, mb: Transition, gamma):
     """Alg. 2 line 10 as written: y = r + gamma (1 - terminated) Q_w'(s', mu_theta_k(s')) with the CURRENT
     policy mean, no target actor. A truncated transition bootstraps; only a true terminal does not."""
@@ -426,25 +383,25 @@ def q_target(critic_target, actor, mb: Transition, gamma):
 
 
 @eqx.filter_jit
-def critic_phase(critic, critic_target, opt_state, actor, buf: Buffer, key, iters, batch_size, gamma, polyak, opt):
-    """Alg. 2 lines 10-11: `iters` Adam steps on minibatches drawn uniformly from B, with a Polyak update of
-    the target after every step (DDPG-style)."""
+def critic_phase(critic, critic_target, opt_state, actor, buf: Buffer, key, args: Args):
+    """Alg. 2 lines 10-11: critic_iters Adam steps on minibatches drawn uniformly from B, with a Polyak update
+    of the target after every step (DDPG-style)."""
     params, static = eqx.partition(critic, eqx.is_array)
+    opt, polyak = optax.adam(args.critic_lr), args.polyak
 
     def step(carry, k):
         params, target, opt_state = carry
-        mb = jax.tree.map(lambda d: d[sample_indices(k, buf, batch_size)], buf.data)
-        y = q_target(eqx.combine(target, static), actor, mb, gamma)
-        loss, grads = eqx.filter_value_and_grad(q_loss)(
-            eqx.combine(params, static), mb.obs, mb.action, jax.lax.stop_gradient(y)
-        )
+        mb = jax.tree.map(lambda d: d[sample_indices(k, buf, args.batch_size)], buf.data)
+        y = lax.stop_gradient(q_target(eqx.combine(target, static), actor, mb, args.gamma))
+        q_loss = lambda c: jnp.mean((c(mb.obs, mb.action) - y) ** 2)  # Eq. 27
+        loss, grads = eqx.filter_value_and_grad(q_loss)(eqx.combine(params, static))
         updates, opt_state = opt.update(grads, opt_state, params)
         params = eqx.apply_updates(params, updates)
         target = jax.tree.map(lambda t, w: polyak * t + (1 - polyak) * w, target, params)  # Alg. 2 line 11
         return (params, target, opt_state), loss
 
     init = (params, eqx.filter(critic_target, eqx.is_array), opt_state)
-    (params, target, opt_state), losses = jax.lax.scan(step, init, jax.random.split(key, iters))
+    (params, target, opt_state), losses = lax.scan(step, init, jax.random.split(key, args.critic_iters))
     return eqx.combine(params, static), eqx.combine(target, static), opt_state, losses.mean()
 
 
@@ -454,16 +411,14 @@ def gae(rewards, values, next_values, terminated, dones, gamma, lam):
     with V(s_T) of the final observation; a terminated one does not. Returns (advantages, returns-to-go)."""
 
     def step(carry, x):
-        adv_next, ret_next = carry
-        r, v, nv, term, done = x
-        delta = r + gamma * (1 - term) * nv - v
+        (adv_next, ret_next), (r, v, nv, term, done) = carry, x
+        delta = r + gamma * (1 - term) * nv - v  # the TD error
         adv = delta + gamma * lam * (1 - done) * adv_next
         ret = r + gamma * (1 - term) * jnp.where(done, nv, ret_next)
         return (adv, ret), (adv, ret)
 
     init = (jnp.zeros_like(rewards[0]), jnp.zeros_like(rewards[0]))
-    _, (adv, ret) = jax.lax.scan(step, init, (rewards, values, next_values, terminated, dones), reverse=True)
-    return adv, ret
+    return lax.scan(step, init, (rewards, values, next_values, terminated, dones), reverse=True)[1]
 
 
 @eqx.filter_jit
@@ -490,33 +445,27 @@ class OnPolicyBatch(NamedTuple):
 def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef):
     """Eq. 36: -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j)). Q_w is not differentiated
     (only `actor` is), and the Q term reaches the mean network only: log-std does not enter mu."""
-    logp = log_prob(actor, x, a)
+    logp = actor.log_prob(x, a)
     ratio = jnp.exp(logp - logp_old)
     clipped = jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef)
     ppo = jnp.mean(jnp.minimum(ratio * learning_signal, clipped * learning_signal))
     q = jnp.mean(critic(xq, actor(xq)))
-    aux = dict(
-        approx_kl=jnp.mean(logp_old - logp),
-        clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef),
-        ppo_objective=ppo,
-        q_objective=q,
-    )
-    return -(1 - nu) * ppo - b * q, aux
+    aux = dict(approx_kl=jnp.mean(logp_old - logp), clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef))
+    return -(1 - nu) * ppo - b * q, aux | dict(ppo_objective=ppo, q_objective=q)
 
 
 @eqx.filter_jit
-def policy_phase(
-    actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key, nu, b, iters, m, recent, clip_coef, target_kl, opt
-):
-    """Alg. 2 lines 20-21: `iters` full-batch Adam steps, a fresh draw of M states from B per step by eta.
+def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key, nu, b, args: Args):
+    """Alg. 2 lines 20-21: pi_iters full-batch Adam steps, a fresh draw of M states from B per step by eta.
     Early stop when approx. KL > 1.5 x target (only if nu < 1)."""
-    logp_old = jax.lax.stop_gradient(log_prob(actor, data.obs, data.action))
+    logp_old = lax.stop_gradient(actor.log_prob(data.obs, data.action))
     params, static = eqx.partition(actor, eqx.is_array)
+    opt, loss_fn = optax.adam(args.policy_lr), eqx.filter_value_and_grad(policy_loss, has_aux=True)
 
     def step(carry, k):
         params, opt_state, stopped = carry
-        xq = buf.data.obs[sample_indices(k, buf, m, recent)]
-        (loss, aux), grads = eqx.filter_value_and_grad(policy_loss, has_aux=True)(
+        xq = buf.data.obs[sample_indices(k, buf, args.policy_batch_size, args.eta == "recent")]
+        (loss, aux), grads = loss_fn(
             eqx.combine(params, static),
             critic,
             data.obs,
@@ -526,17 +475,16 @@ def policy_phase(
             xq,
             nu,
             b,
-            clip_coef,
+            args.clip_coef,
         )
-        stopped = stopped | ((aux["approx_kl"] > 1.5 * target_kl) & (nu < 1))
+        stopped = stopped | ((aux["approx_kl"] > 1.5 * args.target_kl) & (nu < 1))
         updates, new_opt_state = opt.update(grads, opt_state, params)
-        params, opt_state = tree_where(
-            stopped, (params, opt_state), (eqx.apply_updates(params, updates), new_opt_state)
-        )
+        new = (eqx.apply_updates(params, updates), new_opt_state)
+        params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), (params, opt_state), new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
 
     init = (params, opt_state, jnp.array(False))
-    (params, opt_state, _), (loss, aux, active) = jax.lax.scan(step, init, jax.random.split(key, iters))
+    (params, opt_state, _), (loss, aux, active) = lax.scan(step, init, jax.random.split(key, args.pi_iters))
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
     stats |= dict(approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)
@@ -545,19 +493,18 @@ def policy_phase(
 
 # ---------------------------------------------------------------- on-policy critic V_u (Alg. 2 line 22, Eq. 32)
 @eqx.filter_jit
-def value_phase(value, opt_state, obs, returns, iters, opt):
-    """`iters` full-batch steps of MSE to the discounted returns-to-go."""
+def value_phase(value, opt_state, obs, returns, args: Args):
+    """v_iters full-batch steps of MSE to the discounted returns-to-go."""
     params, static = eqx.partition(value, eqx.is_array)
+    opt, loss_fn = optax.adam(args.vf_lr), eqx.filter_value_and_grad(lambda v: jnp.mean((v(obs) - returns) ** 2))
 
     def step(carry, _):
         params, opt_state = carry
-        loss, grads = eqx.filter_value_and_grad(lambda v: jnp.mean((v(obs) - returns) ** 2))(
-            eqx.combine(params, static)
-        )
+        loss, grads = loss_fn(eqx.combine(params, static))
         updates, opt_state = opt.update(grads, opt_state, params)
         return (eqx.apply_updates(params, updates), opt_state), loss
 
-    (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), None, length=iters)
+    (params, opt_state), losses = lax.scan(step, (params, opt_state), None, length=args.v_iters)
     return eqx.combine(params, static), opt_state, losses[0]
 
 
@@ -580,11 +527,9 @@ def nu_at(epoch, args) -> float:
     if args.nu_end is None or epoch < args.nu_hold_epochs:
         return args.nu
     k = (epoch - args.nu_hold_epochs) // args.nu_step_every + 1
-    return (
-        max(args.nu_end, args.nu - k * args.nu_step)
-        if args.nu_end < args.nu
-        else min(args.nu_end, args.nu + k * args.nu_step)
-    )
+    if args.nu_end < args.nu:
+        return max(args.nu_end, args.nu - k * args.nu_step)
+    return min(args.nu_end, args.nu + k * args.nu_step)
 
 
 def train(args: Args, run):
@@ -592,18 +537,16 @@ def train(args: Args, run):
     S, num_epochs = args.steps_per_epoch // args.num_envs, args.total_timesteps // args.steps_per_epoch
     # SAME_STEP autoreset: the final obs of an episode comes in info["final_obs"]. The env processes fork first.
     envs, obs = make_vector_env(args.env_id, args.num_envs, args.seed, gym.vector.AutoresetMode.SAME_STEP)
-    obs = obs.astype(np.float32)
+    obs = obs.astype(np.float32)  # float64 -> float32 at the boundary
     eval_env = make_env(args.env_id, render=args.capture_video)()
     eval_env.reset(seed=args.seed + 10_000)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     rng = np.random.default_rng(args.seed)
     key, model_key = jax.random.split(jax.random.PRNGKey(args.seed))
     actor, critic, value = build_models(obs_dim, act_dim, args.policy_std, model_key)
-    pi_opt, q_opt, v_opt = optax.adam(args.policy_lr), optax.adam(args.critic_lr), optax.adam(args.vf_lr)
-    opt_init = lambda opt, net: opt.init(eqx.filter(net, eqx.is_array))  # noqa: E731
-    L = Learner(
-        actor, critic, critic, value, opt_init(pi_opt, actor), opt_init(q_opt, critic), opt_init(v_opt, value), key
-    )  # the target critic starts as Q_w
+    init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # the kernels' Adam states
+    opts = init(args.policy_lr, actor), init(args.critic_lr, critic), init(args.vf_lr, value)
+    L = Learner(actor, critic, critic, value, *opts, key)  # the target critic starts as Q_w
     buf = buffer_init(args.buffer_size, obs_dim, act_dim)  # allocated in full: it never grows
     print(
         f"replay buffer: {sum(x.nbytes for x in buf.data) / 2**20:.1f} MiB for {args.buffer_size} transitions",
@@ -618,120 +561,61 @@ def train(args: Args, run):
         eval_env.state = host["eval_env"]
         rng.bit_generator.state = host["rng"]
         obs, ep_ret, ep_len, start, last_return = (host[k] for k in ("obs", "ep_ret", "ep_len", "epoch", "last_return"))
-    flat = lambda x: x.reshape(S * args.num_envs, *x.shape[2:])  # noqa: E731 - [S, N, ...] -> [S*N, ...]
+    flat = lambda x: x.reshape(S * args.num_envs, *x.shape[2:])  # [S, N, ...] -> [S*N, ...]
 
     for epoch in range(start, num_epochs):
-        global_step, nu = (epoch + 1) * args.steps_per_epoch, nu_at(epoch, args)
+        global_step, nu, clock = (epoch + 1) * args.steps_per_epoch, nu_at(epoch, args), [time.time()]
         # Alg. 2 line 8: D, steps_per_epoch steps of the stochastic policy pi_theta_k
-        t0 = time.time()
         d, obs, finished = collect(envs, make_policy(L.actor, rng), obs, S, ep_ret, ep_len)
-        t_rollout = time.time() - t0
+        clock.append(time.time())
 
         # Alg. 2 line 9: B = B u D
-        buf = buffer_add(
-            buf, Transition(flat(d.obs), flat(d.action_exec), flat(d.reward), flat(d.next_obs), flat(d.terminated))
-        )
+        buf = buffer_add(buf, Transition(*map(flat, (d.obs, d.action_exec, d.reward, d.next_obs, d.terminated))))
         # Alg. 2 lines 10-11: critic_iters steps on minibatches from B, Polyak after each
-        t0 = time.time()
         key, kq, kp = jax.random.split(L.key, 3)
         critic, critic_target, critic_opt, qf_loss = critic_phase(
-            L.critic,
-            L.critic_target,
-            L.critic_opt,
-            L.actor,
-            buf,
-            kq,
-            args.critic_iters,
-            args.batch_size,
-            args.gamma,
-            args.polyak,
-            q_opt,
+            L.critic, L.critic_target, L.critic_opt, L.actor, buf, kq, args
         )
         L = L._replace(critic=critic, critic_target=critic_target, critic_opt=critic_opt, key=key)
-        t_critic = time.time() - t0
+        clock.append(time.time())
 
         # Alg. 2 line 12: GAE on D with V_u
-        t0 = time.time()
         adv, ret = advantages(L.value, d, args.gamma, args.gae_lambda)
         # Alg. 2 lines 13-19 without the control variate: l = A_hat, b = nu
         data = OnPolicyBatch(flat(d.obs), flat(d.action), adv)
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
-        actor, actor_opt, pstats = policy_phase(
-            L.actor,
-            L.actor_opt,
-            L.critic,
-            data,
-            buf,
-            kp,
-            nu_j,
-            nu_j,
-            args.pi_iters,
-            args.policy_batch_size,
-            args.eta == "recent",
-            args.clip_coef,
-            args.target_kl,
-            pi_opt,
-        )
+        actor, actor_opt, pstats = policy_phase(L.actor, L.actor_opt, L.critic, data, buf, kp, nu_j, nu_j, args)
         L = L._replace(actor=actor, actor_opt=actor_opt)
-        t_policy = time.time() - t0
+        clock.append(time.time())
 
         # Alg. 2 line 22: V_u on the returns-to-go of D
-        t0 = time.time()
-        value, value_opt, v_loss = value_phase(L.value, L.value_opt, data.obs, ret, args.v_iters, v_opt)
+        value, value_opt, v_loss = value_phase(L.value, L.value_opt, data.obs, ret, args)
         L = L._replace(value=value, value_opt=value_opt)
-        t_value = time.time() - t0
+        clock.append(time.time())
 
-        # bookkeeping: the NaN guard, evaluation every eval_every epochs, the logs, checkpoints
-        losses = {"qf_loss": float(qf_loss), "value_loss": float(v_loss)} | {k: float(v) for k, v in pstats.items()}
-        run.check_finite(
-            global_step,
-            {
-                "observations": d.next_obs,
-                "rewards": d.reward,
-                "critic loss": losses["qf_loss"],
-                "policy loss": losses["policy_loss"],
-                "value loss": losses["value_loss"],
-                "critic parameters": L.critic,
-                "policy parameters": L.actor,
-                "value parameters": L.value,
-            },
-        )
+        # Bookkeeping: the NaN guard, an evaluation every eval_every epochs, the logs, a checkpoint when due
+        losses = {f"losses/{k}": float(v) for k, v in (dict(qf_loss=qf_loss, value_loss=v_loss) | pstats).items()}
+        run.check_finite(global_step, {"observations": d.next_obs, "rewards": d.reward} | losses | L._asdict())
         is_eval = epoch == num_epochs - 1 or (args.eval_every and (epoch + 1) % args.eval_every == 0)
         frames = [] if is_eval and args.capture_video else None
         ev = evaluate(eval_env, L.actor, args.n_eval_episodes, frames) if is_eval else {}
         run.save_video(frames, global_step, eval_env.metadata["render_fps"])
         last_return = float(np.mean([r for r, _ in finished])) if finished else last_return
+        row = dict(global_step=global_step, epoch=epoch) | {"charts/nu": nu, "charts/episodes": len(finished)} | losses
+        row |= {
+            "charts/episodic_return": last_return if finished else "",
+            "eval/episodic_return": ev.get("episodic_return", ""),
+        }
+        row |= {"charts/episodic_length": np.mean([n for _, n in finished]) if finished else ""}
+        row["charts/policy_std"] = np.exp(np.asarray(L.actor.log_std)).mean()
         run.log(
-            {
-                "global_step": global_step,
-                "epoch": epoch,
-                "charts/nu": nu,
-                "charts/episodic_return": last_return if finished else "",
-                "charts/episodic_length": float(np.mean([n for _, n in finished])) if finished else "",
-                "charts/episodes": len(finished),
-                "eval/episodic_return": ev.get("episodic_return", ""),
-            }
-            | {f"losses/{k}": v for k, v in losses.items()}
-            | {
-                "charts/policy_std": float(np.exp(np.asarray(L.actor.log_std)).mean()),
-                "time/rollout": t_rollout,
-                "time/critic": t_critic,
-                "time/policy": t_policy,
-                "time/value": t_value,
-            }
+            row | dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock), strict=True))
         )
-        host = lambda: dict(
-            epoch=epoch + 1,
-            last_return=last_return,
-            rng=rng.bit_generator.state,
-            obs=obs,
-            ep_ret=ep_ret,  # noqa: E731
-            ep_len=ep_len,
-            envs=envs.get_attr("state"),
-            eval_env=eval_env.state,
-        )
-        run.end_round(global_step, epoch, True, lambda: ((L, filled(buf)), host(), (L.actor, L.critic)))
+        host = dict(epoch=epoch + 1, last_return=last_return, rng=rng.bit_generator.state, obs=obs, ep_ret=ep_ret)
+        host |= dict(ep_len=ep_len, eval_env=eval_env.state)
+        snapshot = lambda: ((L, filled(buf)), host | dict(envs=envs.get_attr("state")), (L.actor, L.critic))
+        run.end_round(global_step, epoch, True, snapshot)
 
     if args.save_model:
         run.save_model((L.actor, L.critic))
@@ -740,12 +624,11 @@ def train(args: Args, run):
 
 
 # ---- run plumbing: nothing below this line changes what is learned ----
-# The same text in ppgi.py, ppgi_cv.py and ppgi_her.py. It reaches the algorithm only through Args, the range
-# tables (POSITIVE, NON_NEGATIVE, FRACTIONS), ROUND, steps_per_round, resolve_env_id, resolve_args, make_env,
-# model_like, evaluate_model and train.
-SCRIPT = os.path.basename(__file__)  # a renamed copy reports its own name
-CHECKPOINT = "checkpoint.ckpt"
-SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# The same text in ppgi.py, ppgi_cv.py and ppgi_her.py. It reaches the algorithm only through Args, POSITIVE,
+# NON_NEGATIVE, FRACTIONS, ROUND, steps_per_round, resolve_env_id, resolve_args, make_env, model_like,
+# evaluate_model and train.
+SCRIPT, CHECKPOINT = os.path.basename(__file__), "checkpoint.ckpt"  # a renamed copy reports its own name
+SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU rendering costs ~25 ms a frame at 240
 SHOWN = ("charts/episodic_return", "charts/success_rate", "eval/episodic_return", "eval/success_rate", "charts/nu")
 
 
@@ -761,68 +644,73 @@ class Stopped(Exception):
         self.code = code
 
 
+class Resumable(gym.Wrapper):
+    """An env whose whole state reads and writes as `state` (MuJoCo's MjData, the time-limit counter, the env's
+    RNG), so that a resumed run continues bit for bit. Vector envs reach it with get_attr / set_attr."""
+
+    @property
+    def state(self):
+        u = self.env.unwrapped
+        return dict(
+            data=u.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=u.np_random.bit_generator.state
+        )
+
+    @state.setter
+    def state(self, s):
+        mujoco.mj_copyData(self.env.unwrapped.data, self.env.unwrapped.model, s["data"])
+        self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
+        self.env.unwrapped.np_random.bit_generator.state = s["rng"]
+
+
+def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
+    """num_envs envs (one: in this process; more: a process each), env i seeded seed + i. The env processes
+    ignore SIGINT/SIGTERM, which reach the whole process group: this process alone decides when to stop."""
+    fns = [make_env(env_id, render) for _ in range(num_envs)]
+    handlers = [signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS]
+    kw = dict(autoreset_mode=autoreset_mode) | ({} if num_envs == 1 else dict(context="fork"))
+    envs = (gym.vector.SyncVectorEnv if num_envs == 1 else gym.vector.AsyncVectorEnv)(fns, **kw)
+    for sig, h in zip(SIGNALS, handlers, strict=True):
+        signal.signal(sig, h)
+    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
+    return envs, envs.reset(seed=seed)[0]
+
+
 def check_args(args: Args) -> Args:
     """The range tables, the script's own checks and defaults (resolve_args), then what the extras need."""
-    tables = (
+    for names, ok, what in (
         (POSITIVE, lambda v: v > 0, "positive"),
         (NON_NEGATIVE, lambda v: v >= 0, ">= 0"),
         (FRACTIONS, lambda v: 0 <= v <= 1, "in [0, 1]"),
-    )
-    for names, ok, what in tables:
-        for name in names:
-            v = getattr(args, name)
+    ):
+        for name, v in ((name, getattr(args, name)) for name in names):
             if v is not None and not ok(v):
                 raise UsageError(f"--{name.replace('_', '-')} must be {what}, got {v}")
     args = resolve_args(args)
-    if args.capture_video:
-        render_check(args.env_id)
+    if args.capture_video:  # render a frame and load the encoder in a forked child: EGL made here would hang the envs
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL (a GPU, or Mesa's CPU renderer); or osmesa
+        ours, theirs = multiprocessing.Pipe()
+        proc = multiprocessing.get_context("fork").Process(target=render_check, args=(args.env_id, theirs))
+        proc.start()
+        proc.join()
+        err = ours.recv() if ours.poll() else f"the check died with exit code {proc.exitcode}"
+        if err:
+            raise UsageError(f"--capture-video cannot render or encode (MUJOCO_GL={os.environ['MUJOCO_GL']}): {err}")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs Weights & Biases: pip install wandb")
     return args
 
 
-def render_check(env_id):
-    """Render one frame and load the mp4 encoder in a forked child: an EGL context made in this process would
-    hang the env processes forked after it."""
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL (a GPU, or Mesa's CPU renderer); or osmesa
-    ctx = multiprocessing.get_context("fork")
-    ours, theirs = ctx.Pipe()
+def render_check(env_id, conn):
+    try:
+        env = make_env(env_id, render=True)()
+        env.reset(seed=0)
+        env.render()
+        env.close()
+        import imageio_ffmpeg  # noqa: F401 - writes the mp4 files
 
-    def child():
-        try:
-            env = make_env(env_id, render=True)()
-            env.reset(seed=0)
-            env.render()
-            env.close()
-            import imageio_ffmpeg  # noqa: F401, PLC0415 - writes the mp4 files
-
-            theirs.send("")
-        except Exception as e:
-            theirs.send(f"{type(e).__name__}: {e}".splitlines()[0])
-
-    proc = ctx.Process(target=child)
-    proc.start()
-    proc.join()
-    err = ours.recv() if ours.poll() else f"the check died with exit code {proc.exitcode}"
-    if err:
-        raise UsageError(f"--capture-video cannot render or encode (MUJOCO_GL={os.environ['MUJOCO_GL']}): {err}")
-
-
-def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
-    """num_envs envs (one: in this process, more: one process each), env i seeded seed + i. The env processes
-    ignore SIGINT/SIGTERM, which reach the whole process group: this process alone decides when to stop."""
-    fns = [make_env(env_id, render) for _ in range(num_envs)]
-    handlers = [signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS]
-    envs = (
-        gym.vector.SyncVectorEnv(fns, autoreset_mode=autoreset_mode)
-        if num_envs == 1
-        else gym.vector.AsyncVectorEnv(fns, autoreset_mode=autoreset_mode, context="fork")
-    )
-    for sig, h in zip(SIGNALS, handlers):
-        signal.signal(sig, h)
-    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
-    obs, _ = envs.reset(seed=seed)
-    return envs, obs
+        conn.send("")
+    except Exception as e:
+        conn.send(f"{type(e).__name__}: {e}".splitlines()[0])
 
 
 def write_atomic(path, write, mode="wb"):
@@ -843,74 +731,57 @@ def save_model(path, model):
 
 
 def put_arrays(arrays, like):
-    """A checkpoint's arrays in the structure of `like` (a replay buffer's were saved to its filled rows)."""
+    """A checkpoint's arrays in the structure of `like` (a replay buffer's were saved to their filled rows)."""
     leaves, static = eqx.partition(like, eqx.is_array_like)
     flat, treedef = jax.tree.flatten(leaves)
-
-    def fits(a, x):
-        shape = np.shape(x)
-        return a.dtype == np.asarray(x).dtype and (
-            a.shape == shape or (a.ndim > 0 and a.shape[1:] == shape[1:] and len(a) <= shape[0])
-        )
-
-    def put(a, x):
-        if a.shape != np.shape(x):
-            a = np.concatenate([a, np.zeros((len(x) - len(a), *a.shape[1:]), a.dtype)])
-        return jnp.asarray(a) if isinstance(x, jax.Array) else a if isinstance(x, np.ndarray) else a.item()
-
+    fits = lambda a, x: (
+        a.dtype == np.asarray(x).dtype
+        and (a.shape == np.shape(x) or (a.ndim > 0 and a.shape[1:] == np.shape(x)[1:] and len(a) <= len(x)))
+    )
     if len(arrays) != len(flat) or not all(map(fits, arrays, flat)):
         raise UsageError("the checkpoint's arrays do not fit this run's networks and buffer")
-    return eqx.combine(jax.tree.unflatten(treedef, list(map(put, arrays, flat))), static)
+    pad = lambda a, x: (
+        a if a.shape == np.shape(x) else np.concatenate([a, np.zeros((len(x) - len(a), *a.shape[1:]), a.dtype)])
+    )
+    like_x = lambda a, x: jnp.asarray(a) if isinstance(x, jax.Array) else a if isinstance(x, np.ndarray) else a.item()
+    return eqx.combine(
+        jax.tree.unflatten(treedef, [like_x(pad(a, x), x) for a, x in zip(arrays, flat, strict=True)]), static
+    )
 
 
-class Run:
+class Run(contextlib.ExitStack):
     """A run folder (config.json, progress.csv, TensorBoard events, checkpoint, models/, videos/), the progress
-    bar, SIGINT/SIGTERM and the NaN guard. train() calls begin, check_finite, save_video, log, end_round and
-    save_model."""
+    bar, SIGINT/SIGTERM and the NaN guard; what it opens closes when the `with` block ends. train() calls begin,
+    check_finite, save_video, log, end_round and save_model."""
 
     def __init__(self, args: Args, run_dir=None, saved=None):
+        super().__init__()
         self.args, self.saved, self.signum = args, saved, None
-        self.writer = self.csv = self.bar = self.previous = self.wandb = None
         if run_dir is None:
-            name = f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"  # no module:
-            run_dir = os.path.join("runs", name)
+            run_dir = os.path.join(
+                "runs", f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"
+            )
             try:
                 os.makedirs(run_dir)
-                save_json(
-                    os.path.join(run_dir, "config.json"),
-                    asdict(args) | dict(script=SCRIPT, steps_per_round=steps_per_round(args)),
-                )
+                save_json(os.path.join(run_dir, "config.json"), asdict(args) | dict(script=SCRIPT))
             except OSError as e:
                 raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
-        self.dir, self.path = run_dir, os.path.join(run_dir, CHECKPOINT)
-        self.step = saved["global_step"] if saved else 0
+        self.dir, self.path, self.per_round = run_dir, os.path.join(run_dir, CHECKPOINT), steps_per_round(args)
         self.ckpt_step = saved["global_step"] if saved else None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        if self.previous:
-            for sig, h in self.previous.items():
-                signal.signal(sig, h)
-        for x in (self.bar, self.writer, self.csv):
-            if x is not None:
-                x.close()
-        if self.wandb is not None:
-            self.wandb.finish()
+        self.step = self.ckpt_step or 0
 
     def begin(self, total_steps, like):
         """Open the logs and the progress bar and take over SIGINT/SIGTERM. Resuming, return the checkpoint's
-        (tree shaped like `like`, host state) and cut progress.csv back to the checkpoint; else None."""
+        (tree shaped like `like`, host state), and cut progress.csv back to the checkpoint; else None."""
         a, s, self.total = self.args, self.saved, total_steps
         restored = (put_arrays(s["arrays"], like), s["host"]) if s else None
         csv_path = os.path.join(self.dir, "progress.csv")
         if s:
             os.truncate(csv_path, s["progress_bytes"])  # rows logged after the checkpoint are redone, identically
         if a.track:
-            import wandb  # noqa: PLC0415 - optional: checked in check_args
+            import wandb  # optional: checked in check_args
 
-            name, self.wandb = os.path.basename(self.dir), wandb
+            name = os.path.basename(self.dir)
             wandb.init(
                 project=a.wandb_project_name,
                 entity=a.wandb_entity,
@@ -921,24 +792,22 @@ class Run:
                 resume="allow",
                 save_code=True,
             )
-        self.writer = SummaryWriter(self.dir, purge_step=self.step + 1 if s else None)  # drop events past it
+            self.callback(wandb.finish)
+        self.writer = self.enter_context(SummaryWriter(self.dir, purge_step=self.step + 1 if s else None))
         if not s:
-            self.writer.add_text(
-                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(a).items())
-            )
-        self.csv = open(csv_path, "a" if s else "w", newline="")
+            table = "\n".join(f"|{k}|{v}|" for k, v in asdict(a).items())
+            self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+        self.csv = self.enter_context(open(csv_path, "a" if s else "w", newline=""))
         self.columns = s["columns"] if s else None
         self.rows = csv.DictWriter(self.csv, self.columns) if s else None
-        n = steps_per_round(a)
         print(
-            f"{a.env_id}: {total_steps // n} {ROUND}s x {n} steps, {a.num_envs} envs, nu={a.nu}, run folder "
-            f"{self.dir}" + (f", resumed at step {self.step}" if s else ""),
+            f"{a.env_id}: {total_steps // self.per_round} {ROUND}s x {self.per_round} steps, {a.num_envs} envs, "
+            f"nu={a.nu}, run folder {self.dir}" + (f", resumed at step {self.step}" if s else ""),
             file=sys.stderr,
         )
-        self.bar = tqdm(
-            total=total_steps, initial=self.step, unit="step", disable=not sys.stderr.isatty(), dynamic_ncols=True
-        )
-        self.previous = {sig: signal.signal(sig, self.on_signal) for sig in SIGNALS}
+        self.bar = self.enter_context(tqdm(total=total_steps, initial=self.step, disable=not sys.stderr.isatty()))
+        for sig in SIGNALS:
+            self.callback(signal.signal, sig, signal.signal(sig, self.on_signal))
         self.start = time.time() - (s["elapsed"] if s else 0.0)
         return restored
 
@@ -952,40 +821,36 @@ class Run:
             os._exit(128 + signum)
         self.signum = signum
 
-    def where(self, step):
-        return f"at step {step} ({ROUND} {step // steps_per_round(self.args) - 1})"
+    def at(self, step):
+        return f"at step {step} ({ROUND} {step // self.per_round - 1})"
 
     def check_finite(self, step, named):
         """A NaN or inf stops the run before its round is logged or checkpointed: the last checkpoint stays good."""
         for name, x in named.items():
             if not all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(eqx.filter(x, eqx.is_array_like))):
-                kept = (
-                    f"the last good checkpoint is {self.path} (step {self.ckpt_step})"
-                    if self.ckpt_step
-                    else "no checkpoint was written"
-                )
+                kept = f"the last good checkpoint is {self.path} (step {self.ckpt_step})" if self.ckpt_step else ""
                 raise Stopped(
-                    f"error: NaN or inf in the {name} {self.where(step)}; stopped, nothing saved from "
-                    f"this {ROUND}; {kept}",
+                    f"error: NaN or inf in the {name} {self.at(step)}; stopped, nothing saved from this "
+                    f"{ROUND}; {kept or 'no checkpoint was written'}",
                     1,
                 )
 
     def save_video(self, frames, step, fps):
-        if not frames:
-            return
-        import imageio  # noqa: PLC0415 - only --capture-video writes videos
+        if frames:
+            import imageio  # only --capture-video writes videos
 
-        os.makedirs(os.path.join(self.dir, "videos"), exist_ok=True)
-        path = os.path.join(self.dir, "videos", f"eval_{step:09d}.mp4")
-        with warnings.catch_warnings():  # ffmpeg starts by fork + exec, which JAX's fork warning cannot tell apart
-            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-            imageio.mimwrite(f"{path}.tmp.mp4", frames, fps=fps)
-        os.replace(f"{path}.tmp.mp4", path)
+            path = os.path.join(self.dir, "videos", f"eval_{step:09d}.mp4")
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            with warnings.catch_warnings():  # ffmpeg starts by fork + exec, which JAX's fork warning cannot tell apart
+                warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+                imageio.mimwrite(f"{path}.tmp.mp4", frames, fps=fps)
+            os.replace(f"{path}.tmp.mp4", path)
 
     def log(self, row):
         """One row of progress.csv and of TensorBoard scalars (the keys with a slash), and the progress bar."""
         wall = time.time() - self.start
-        row = row | {"wall_time": round(wall, 3), "charts/SPS": int(row["global_step"] / wall)}
+        row = {k: v.item() if isinstance(v, np.generic | np.ndarray | jax.Array) else v for k, v in row.items()}
+        row |= {"wall_time": round(wall, 3), "charts/SPS": int(row["global_step"] / wall)}
         for k, v in row.items():
             if "/" in k and v != "":
                 self.writer.add_scalar(k, v, row["global_step"])
@@ -996,23 +861,22 @@ class Run:
         self.rows.writerow(row)
         self.csv.flush()
         self.bar.update(row["global_step"] - self.step)
-        self.step = row["global_step"]
-        shown = {k: row[k] for k in SHOWN if row.get(k, "") != ""}
+        self.step, shown = row["global_step"], {k: row[k] for k in SHOWN if row.get(k, "") != ""}
         self.bar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in shown.items()} | {"SPS": row["charts/SPS"]})
         if self.bar.disable and any(k.startswith("eval/") and v != "" for k, v in row.items()):
+            text = " ".join(f"{k}={v:.3f}" for k, v in shown.items())
             print(
-                f"{ROUND} {self.step // steps_per_round(self.args) - 1} step {self.step}: "
-                + " ".join(f"{k}={v:.3f}" for k, v in shown.items())
-                + f" SPS={row['charts/SPS']}",
+                f"{ROUND} {self.step // self.per_round - 1} step {self.step}: {text} SPS={row['charts/SPS']}",
                 file=sys.stderr,
             )
 
     def end_round(self, step, epoch, epoch_end, snapshot):
-        """Checkpoint every checkpoint-every epochs, at the end, and on SIGINT/SIGTERM, which then stops the run.
-        `snapshot()` gives (tree of arrays, host state, model) only when a checkpoint is written."""
+        """Checkpoint every checkpoint-every epochs, at the end and on SIGINT/SIGTERM, which then stops the run.
+        `snapshot()` gives (tree of arrays, host state, model), taken only when a checkpoint is written."""
         every, last = self.args.checkpoint_every, step >= self.total
         if self.signum or (every and (last or (epoch_end and (epoch + 1) % every == 0))):
             tree, host, model = snapshot()
+            arrays = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))]
             state = dict(
                 script=SCRIPT,
                 config=asdict(self.args),
@@ -1021,7 +885,7 @@ class Run:
                 progress_bytes=os.path.getsize(self.csv.name),
                 columns=self.columns,
                 host=host,
-                arrays=[np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))],
+                arrays=arrays,
             )
             write_atomic(self.path, lambda f: pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL))
             self.ckpt_step = step
@@ -1030,16 +894,15 @@ class Run:
                 save_model(os.path.join(self.dir, "models", f"model_{step:09d}.eqx"), model)
         if self.signum and not last:
             raise Stopped(
-                f"{signal.Signals(self.signum).name} {self.where(step)}: checkpoint written; resume with: "
+                f"{signal.Signals(self.signum).name} {self.at(step)}: checkpoint written; resume with: "
                 f"python {SCRIPT} --resume {self.dir}",
                 128 + self.signum,
             )
 
     def save_model(self, model):
         """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
-        path = os.path.join(self.dir, "model.eqx")
+        a, path = self.args, os.path.join(self.dir, "model.eqx")
         save_model(path, model)
-        a = self.args
         result = evaluate_model(a.env_id, model, a.seed, a.n_eval_episodes)
         save_json(path[:-4] + ".json", dict(seed=a.seed, n_eval_episodes=a.n_eval_episodes) | result)
         print(f"model saved to {path}", file=sys.stderr)
@@ -1060,17 +923,15 @@ def read_config(run_dir) -> dict:
 
 def load_run(args: Args, argv):
     """--resume RUN_DIR: the run's own config.json and checkpoint, all checked before anything is touched."""
-    run_dir = args.resume
-    given = [a.split("=")[0] for a in argv if a.startswith("--") and a.split("=")[0] != "--resume"]
+    run_dir, given = args.resume, [a.split("=")[0] for a in argv if a.startswith("--") and not a.startswith("--resume")]
     if given:
         raise UsageError(f"--resume continues a run with its own config.json; drop {given[0]}")
     if not os.path.isdir(run_dir):
         raise UsageError(f"no run folder {run_dir}")
-    cfg = read_config(run_dir)
+    cfg, path = read_config(run_dir), os.path.join(run_dir, CHECKPOINT)
     missing = [f.name for f in fields(Args) if f.name not in cfg]
     if missing:
         raise UsageError(f"{run_dir}/config.json has no {missing[0]}: it was written by another version of {SCRIPT}")
-    path = os.path.join(run_dir, CHECKPOINT)
     if not os.path.isfile(path):
         raise UsageError(f"no checkpoint in {run_dir}: nothing to resume (see --checkpoint-every)")
     try:
@@ -1081,31 +942,30 @@ def load_run(args: Args, argv):
         raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
     if script != SCRIPT:
         raise UsageError(f"{path} was written by {script}, not {SCRIPT}")
-    for k in (f.name for f in fields(Args)):
-        if theirs.get(k) != cfg[k]:
-            raise UsageError(
-                f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, config.json says {cfg[k]!r}"
-            )
+    k = next((f.name for f in fields(Args) if theirs.get(f.name) != cfg[f.name]), None)
+    if k:
+        raise UsageError(
+            f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, config.json says {cfg[k]!r}"
+        )
     args = check_args(Args(**{f.name: cfg[f.name] for f in fields(Args)}))
-    n = steps_per_round(args)
-    if saved["global_step"] >= args.total_timesteps // n * n:
+    if saved["global_step"] >= args.total_timesteps // steps_per_round(args) * steps_per_round(args):
         raise UsageError(f"{run_dir} has finished ({saved['global_step']} steps); nothing to resume")
     return args, run_dir, saved
 
 
 def evaluate_saved(args: Args):
     """--eval-model PATH: the saved model of a run (its config.json beside it) evaluated with --seed."""
-    path = args.eval_model
+    path, n = args.eval_model, args.n_eval_episodes
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
-    if not args.n_eval_episodes > 0:
-        raise UsageError(f"--n-eval-episodes must be positive, got {args.n_eval_episodes}")
+    if not n > 0:
+        raise UsageError(f"--n-eval-episodes must be positive, got {n}")
     folder = os.path.dirname(os.path.abspath(path))  # the run folder, or its models/ (--keep-checkpoints)
     cfg = read_config(os.path.dirname(folder) if os.path.basename(folder) == "models" else folder)
     try:  # the evaluation written at save time (model.json), if it used the same seed and episodes
         with open(path[:-4] + ".json") as f:
             saved = json.load(f)
-        saved = saved if (saved["seed"], saved["n_eval_episodes"]) == (args.seed, args.n_eval_episodes) else {}
+        saved = saved if (saved["seed"], saved["n_eval_episodes"]) == (args.seed, n) else {}
     except (OSError, ValueError, KeyError, TypeError):
         saved = {}
     env_id = resolve_env_id(cfg["env_id"])
@@ -1113,12 +973,9 @@ def evaluate_saved(args: Args):
         model = eqx.tree_deserialise_leaves(path, model_like(env_id))
     except Exception as e:  # a truncated or foreign file
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
-    result = evaluate_model(env_id, model, args.seed, args.n_eval_episodes)
-    text = lambda r: " ".join(f"{k}={r[k]:.3f}" for k in result)  # noqa: E731
-    print(
-        f"{env_id} {path}: {text(result)} over {args.n_eval_episodes} episodes"
-        + (f" (at save time, same seeds: {text(saved)})" if saved else "")
-    )
+    result = evaluate_model(env_id, model, args.seed, n)
+    text = lambda r: " ".join(f"{k}={r[k]:.3f}" for k in result)
+    print(f"{env_id} {path}: {text(result)} over {n} episodes" + (f" (at save time: {text(saved)})" if saved else ""))
     return result
 
 

@@ -8,10 +8,10 @@ HER-relabelled transitions (Algorithm 1, `future` strategy). Each cycle the Gaus
 
 `nu = 0` is exactly PPO (HER then has no effect); `nu = 1` is the "DDPG variant" of Sec. 5.2.1.
 
-The file, top to bottom: Args; the env; the networks (UVFA inputs, Sec. 2.12.2); the normaliser (App. A.4);
-rollouts (Alg. 2 line 8) and evaluation; the replay buffer with HER (line 9, Alg. 1); the updates in Alg. 2's
-order: critic (lines 10-11), advantages (12), policy (13-21), V (22); train(). Below the fence line: the run
-plumbing (run folder, logs, checkpoints, signals, input checks, --eval-model), the same in all three scripts.
+Top to bottom: Args; the env; networks (UVFA inputs, Sec. 2.12.2); the normaliser (App. A.4); rollouts (Alg. 2
+line 8) and evaluation; the replay buffer with HER (line 9, Alg. 1); the updates in Alg. 2's order: critic
+(lines 10-11), advantages (12), policy (13-21), V (22); train(). Below the fence line, the run plumbing (run
+folder, logs, checkpoints, signals, input checks, --eval-model), the same text in all three scripts.
 
 Usage: python ppgi_her.py --env-id FetchPush-v2 --nu 0.8
 """
@@ -32,7 +32,7 @@ import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Literal, NamedTuple, Optional
+from typing import Literal, NamedTuple
 
 import equinox as eqx
 import gymnasium as gym
@@ -42,6 +42,7 @@ import mujoco
 import numpy as np
 import optax
 import tyro
+from jax import lax
 from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
@@ -50,7 +51,7 @@ with contextlib.redirect_stderr(io.StringIO()):  # its import prints a notice ab
 gym.register_envs(gymnasium_robotics)
 
 
-@dataclass
+@dataclass(frozen=True)  # hashable: the jitted kernels take it as a static argument
 class Args:
     exp_name: str = "ppgi_her"
     """the name of this experiment (part of the run folder's name)"""
@@ -60,13 +61,13 @@ class Args:
     """a gymnasium-robotics goal task: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide (-v2/-v3 run as -v4)"""
     total_timesteps: int = 2_000_000
     """total environment steps of training (whole cycles: rounded down to a multiple of one cycle)"""
-    num_envs: Optional[int] = None
+    num_envs: int | None = None
     """env processes stepped in parallel; default: the largest divisor of episodes-per-cycle <= CPU count"""
     save_model: bool = False
     """save policy, critic and normaliser to the run folder (`model.eqx`) at the end"""
-    eval_model: Optional[str] = None
+    eval_model: str | None = None
     """path of a saved `model.eqx`: evaluate it (deterministic mean action) and exit without training"""
-    resume: Optional[str] = None
+    resume: str | None = None
     """folder of an interrupted run: continue it from its checkpoint, with that folder's config.json"""
     checkpoint_every: int = 1
     """epochs between checkpoints (about a minute of FetchPush); each replaces the last; 0: only when stopped"""
@@ -78,13 +79,13 @@ class Args:
     """log to Weights & Biases (`pip install wandb`), CleanRL-style: the TensorBoard scalars are synced"""
     wandb_project_name: str = "ppgi"
     """the W&B project"""
-    wandb_entity: Optional[str] = None
+    wandb_entity: str | None = None
     """the W&B team or user; default: yours"""
 
     # Algorithm 2 / Sec. 5.3
-    nu: Optional[float] = None
+    nu: float | None = None
     """interpolation nu in [0, 1] (0 = PPO); default per env: 0.4 FetchReach (Fig. 8a), 0.8 others (Fig. 12)"""
-    nu_end: Optional[float] = None
+    nu_end: float | None = None
     """nu annealing (Sec. 6.3.5): if set, hold nu for nu-hold-epochs, then step it toward nu-end"""
     nu_hold_epochs: int = 400
     """annealing: epochs at the start value of nu (the thesis holds nu = 1 for 400 epochs)"""
@@ -104,13 +105,13 @@ class Args:
     """GAE lambda (thesis A.3; the original HER code used 0.97)"""
     episodes_per_cycle: int = 50
     """episodes E collected per cycle (Sec. 5.3: 50 x 50 steps = 2500 transitions for PPO)"""
-    cycles_per_epoch: Optional[int] = None
+    cycles_per_epoch: int | None = None
     """cycles per epoch (evaluation every epoch); default 10 for FetchReach (Fig. 8), 16 otherwise"""
     buffer_size: int = 1_000_000
     """replay buffer capacity in transitions"""
     critic_iters: int = 40
     """critic minibatch steps per cycle (Sec. 5.3; Appendix A.3 says 80, the original code used 40)"""
-    batch_size: Optional[int] = None
+    batch_size: int | None = None
     """off-policy batch N (critic) = M (policy Q term); default 256 FetchReach, 1024 otherwise (Sec. 6.3.3)"""
     critic_lr: float = 1e-3
     """Adam learning rate of the off-policy critic Q_w"""
@@ -138,46 +139,30 @@ class Args:
     """evaluation episodes with the deterministic mean action, every epoch and at the end"""
 
 
-POSITIVE = (  # range tables, checked before anything else
-    "total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every"
-    " cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step"
-).split()
-NON_NEGATIVE = ("her_k", "checkpoint_every")
-FRACTIONS = ("nu", "nu_end", "gamma", "gae_lambda", "polyak")
-ROUND = "cycle"  # one update round of Alg. 2
-
-
-def steps_per_round(args: Args) -> int:
-    return args.episodes_per_cycle * gym.spec(args.env_id).max_episode_steps
+# Range tables (checked first), and the update round of Alg. 2
+POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every
+    cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step""".split()
+NON_NEGATIVE, FRACTIONS = ["her_k", "checkpoint_every"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
+ROUND = "cycle"
+steps_per_round = lambda args: args.episodes_per_cycle * gym.spec(args.env_id).max_episode_steps
 
 
 def resolve_args(args: Args) -> Args:
     """The env id that runs, the per-task defaults (Sec. 6.3) and the checks that need the task."""
-    if args.clip_target and args.gamma >= 1:
-        raise UsageError("--clip-target needs --gamma below 1")
     env_id = resolve_env_id(args.env_id)
-    reach = env_id.startswith("FetchReach")
-    E, T = args.episodes_per_cycle, gym.spec(env_id).max_episode_steps
+    reach, E, T = env_id.startswith("FetchReach"), args.episodes_per_cycle, gym.spec(env_id).max_episode_steps
     num_envs = args.num_envs or max(d for d in range(1, min(E, os.cpu_count() or 1) + 1) if E % d == 0)
-    for ok, msg in (
-        (E % num_envs == 0, f"--episodes-per-cycle ({E}) must be a multiple of --num-envs ({num_envs})"),
-        (
-            args.total_timesteps >= E * T,
-            f"--total-timesteps {args.total_timesteps} is below one cycle; "
-            f"the minimum is episodes-per-cycle x {T} = {E * T}",
-        ),
-        (args.buffer_size >= E * T, f"--buffer-size {args.buffer_size} must hold one cycle ({E * T} transitions)"),
-    ):
-        if not ok:
+    for bad, msg in [
+        (args.clip_target and args.gamma >= 1, "--clip-target needs --gamma below 1"),
+        (E % num_envs, f"--episodes-per-cycle ({E}) must be a multiple of --num-envs ({num_envs})"),
+        (args.total_timesteps < E * T, f"--total-timesteps {args.total_timesteps} is below one cycle ({E * T} steps)"),
+        (args.buffer_size < E * T, f"--buffer-size {args.buffer_size} must hold one cycle ({E * T} transitions)"),
+    ]:
+        if bad:
             raise UsageError(msg)
-    return replace(
-        args,
-        env_id=env_id,
-        num_envs=num_envs,
-        nu=args.nu if args.nu is not None else (0.4 if reach else 0.8),
-        batch_size=args.batch_size or (256 if reach else 1024),
-        cycles_per_epoch=args.cycles_per_epoch or (10 if reach else 16),
-    )
+    nu, batch_size, cycles = (0.4, 256, 10) if reach else (0.8, 1024, 16)
+    defaults = dict(batch_size=args.batch_size or batch_size, cycles_per_epoch=args.cycles_per_epoch or cycles)
+    return replace(args, env_id=env_id, num_envs=num_envs, nu=nu if args.nu is None else args.nu, **defaults)
 
 
 # ---------------------------------------------------------------- the env
@@ -186,58 +171,31 @@ FETCH_TASKS = ("FetchReach", "FetchPush", "FetchPickAndPlace", "FetchSlide")
 
 def resolve_env_id(env_id: str) -> str:
     """Map Fetch -v1/-v2/-v3 to -v4 (the same task; gymnasium-robotics 1.4 builds only -v4, -v1 needs mujoco-py)."""
-    m = re.fullmatch(r"(Fetch\w+?)(Dense)?-v(\d+)", env_id)
-    if m and m.group(3) in ("1", "2", "3"):
+    m = re.fullmatch(r"(Fetch\w+?)(Dense)?-v([123])", env_id)
+    if m:
         new = f"{m.group(1)}{m.group(2) or ''}-v4"
-        print(
-            f"notice: {env_id} runs as {new} (the same task; gymnasium-robotics 1.4 builds only -v4)", file=sys.stderr
-        )
+        print(f"notice: {env_id} runs as {new} (the same task; gymnasium-robotics 1.4 has only -v4)", file=sys.stderr)
         env_id = new
     try:
         spec = gym.spec(env_id)
     except gym.error.Error as e:
         raise UsageError(f"unknown env id {env_id!r}: {e}") from None
     if not env_id.startswith(FETCH_TASKS):
-        raise UsageError(
-            f"{env_id} is not a Fetch goal task; {SCRIPT} needs one of {', '.join(FETCH_TASKS)} "
-            "(use ppgi.py for flat-observation tasks)"
-        )
+        raise UsageError(f"{env_id} is not a Fetch goal task ({', '.join(FETCH_TASKS)}); use ppgi.py for flat ones")
     try:
         gym.make(env_id).close()
     except Exception as e:  # e.g. the bare AssertionError of every Fetch env under mujoco >= 3.12
-        raise UsageError(f"cannot build {env_id}: {type(e).__name__} {e} (Fetch needs mujoco < 3.12)".strip()) from None
+        raise UsageError(f"cannot build {env_id}: {type(e).__name__} {e} (Fetch needs mujoco < 3.12)") from None
     return spec.id
 
 
-class Resumable(gym.Wrapper):
-    """An env whose whole state reads and writes as `state`: MuJoCo's MjData (positions, velocities, warm start,
-    derived quantities), the time-limit counter and the env's RNG, so that a resumed run continues bit for bit.
-    Vector envs reach it with get_attr / set_attr."""
-
-    @property
-    def state(self):
-        u = self.env.unwrapped
-        return dict(
-            data=u.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=u.np_random.bit_generator.state
-        )
-
-    @state.setter
-    def state(self, s):
-        u = self.env.unwrapped
-        mujoco.mj_copyData(u.data, u.model, s["data"])
-        self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
-        u.np_random.bit_generator.state = s["rng"]
-
-
-VIDEO_SIZE = 240  # pixels; CPU rendering (EGL on Mesa) costs ~25 ms a frame at this size, ~100 ms at 480
-
-
 def make_env(env_id: str, render=False):
-    def thunk():
-        kw = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
-        return Resumable(gym.make(env_id, **kw))
+    kw = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
+    return lambda: Resumable(gym.make(env_id, **kw))  # Resumable: checkpoints hold the env's whole state
 
-    return thunk
+
+def env_dims(space):
+    return space["observation"].shape[0], space["desired_goal"].shape[0]
 
 
 # ---------------------------------------------------------------- networks (UVFA inputs, Sec. 2.12.2)
@@ -253,6 +211,10 @@ class Actor(eqx.Module):
 
     def __call__(self, x):
         return jax.vmap(self.mean)(x)
+
+    def log_prob(self, x, a):
+        mu, log_std = self(x), self.log_std
+        return jnp.sum(-0.5 * ((a - mu) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi), -1)
 
 
 class Critic(eqx.Module):
@@ -285,63 +247,39 @@ def build_models(obs_dim, goal_dim, act_dim, policy_std, key):
     return Actor(in_dim, act_dim, policy_std, ka), Critic(in_dim, act_dim, kc), Value(in_dim, kv)
 
 
-def log_prob(actor, x, a):
-    mu, log_std = actor(x), actor.log_std
-    return jnp.sum(-0.5 * ((a - mu) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi), -1)
-
-
 # ---------------------------------------------------------------- normaliser (Appendix A.4)
 CLIP_RAW, CLIP_NORM, STD_EPS = 200.0, 5.0, 0.01
 
 
 class RunningStats(NamedTuple):
-    """Running mean/variance of one input (obs or goal) over all data seen, in float64 on the host."""
+    """Running count, mean and variance per feature of one input (obs or goal), float64 on the host."""
 
     count: np.ndarray
     mean: np.ndarray
     var: np.ndarray
 
+    @staticmethod
+    def init(dim):
+        return RunningStats(np.zeros(()), np.zeros(dim), np.ones(dim))
 
-def stats_init(dim):
-    return RunningStats(np.zeros(()), np.zeros(dim), np.ones(dim))
+    def update(self, x):
+        """Merge a batch [n, dim] (raw values clipped to +-200) into the running stats (Chan et al.)."""
+        x = np.clip(np.asarray(x, np.float64).reshape(-1, self.mean.shape[0]), -CLIP_RAW, CLIP_RAW)
+        n, delta = self.count + len(x), x.mean(0) - self.mean
+        m2 = self.var * self.count + x.var(0) * len(x) + delta**2 * self.count * len(x) / n
+        return RunningStats(n, self.mean + delta * len(x) / n, m2 / n)
 
-
-def stats_update(s: RunningStats, x) -> RunningStats:
-    """Merge a batch [n, dim] (raw values clipped to +-200) into the running stats (Chan et al.)."""
-    x = np.clip(np.asarray(x, np.float64).reshape(-1, s.mean.shape[0]), -CLIP_RAW, CLIP_RAW)
-    n = s.count + len(x)
-    delta = x.mean(0) - s.mean
-    mean = s.mean + delta * len(x) / n
-    m2 = s.var * s.count + x.var(0) * len(x) + delta**2 * s.count * len(x) / n
-    return RunningStats(n, mean, m2 / n)
-
-
-class Norm(NamedTuple):
-    """Float32 normaliser parameters handed to the kernels: mean and std (floored at 0.01) per feature."""
-
-    obs_mean: jax.Array
-    obs_std: jax.Array
-    goal_mean: jax.Array
-    goal_std: jax.Array
+    def params(self):
+        """The float32 mean and std (floored at 0.01) that the networks' inputs are normalised with."""
+        return jnp.asarray(self.mean, jnp.float32), jnp.asarray(np.maximum(np.sqrt(self.var), STD_EPS), jnp.float32)
 
 
-def norm_params(obs_stats: RunningStats, goal_stats: RunningStats) -> Norm:
-    def f(s):
-        return jnp.asarray(s.mean, jnp.float32), jnp.asarray(np.maximum(np.sqrt(s.var), STD_EPS), jnp.float32)
-
-    return Norm(*f(obs_stats), *f(goal_stats))
-
-
-def normalize(x, mean, std):
-    """Clip raw values to +-200, standardise, clip to +-5. Array methods: works on numpy and jax arrays."""
-    return ((x.clip(-CLIP_RAW, CLIP_RAW) - mean) / std).clip(-CLIP_NORM, CLIP_NORM)
-
-
-def net_input(norm: Norm, obs, goal):
-    """[normalised obs, normalised goal]: the input of every network."""
-    return jnp.concatenate(
-        [normalize(obs, norm.obs_mean, norm.obs_std), normalize(goal, norm.goal_mean, norm.goal_std)], -1
-    )
+def net_input(norm, obs, goal, xp=jnp):
+    """[normalised obs, normalised goal], the input of every network; norm = (obs_stats.params(),
+    goal_stats.params()). Raw values are clipped to +-200, standardised, clipped to +-5. With xp=np, on the host."""
+    f = lambda x, mean, std: ((x.clip(-CLIP_RAW, CLIP_RAW) - mean) / std).clip(-CLIP_NORM, CLIP_NORM)
+    (obs_mean, obs_std), (goal_mean, goal_std) = norm
+    return xp.concatenate([f(obs, obs_mean, obs_std), f(goal, goal_mean, goal_std)], -1)
 
 
 # ---------------------------------------------------------------- rollouts (Alg. 2 line 8) and evaluation
@@ -358,40 +296,24 @@ class Episodes(NamedTuple):
 
 def run_episodes(envs, policy, n_episodes, T, frames=None) -> Episodes:
     """Fixed-length episodes on all envs at once, all reset together (no transition crosses a reset).
-    `policy(obs, goal) -> action` is called once per vector step for all envs. With a `frames` list, the
-    first episode of env 0 is rendered into it."""
-    n = envs.num_envs
-    rounds = -(-n_episodes // n)
-    space = envs.single_observation_space
-    obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
-    act_dim, low, high = envs.single_action_space.shape[0], envs.single_action_space.low, envs.single_action_space.high
-    E = rounds * n
-    z = lambda *shape, dtype=np.float32: np.zeros((E, *shape), dtype)  # noqa: E731
-    out = Episodes(
-        z(T + 1, obs_dim),
-        z(T + 1, goal_dim),
-        z(goal_dim),
-        z(T, act_dim),
-        z(T, act_dim),
-        z(T),
-        z(dtype=bool),
-        z(dtype=bool),
-    )
-    for r in range(rounds):
-        i = slice(r * n, (r + 1) * n)
+    `policy(obs, goal)` acts for all envs at each vector step. With a `frames` list, the first episode of env 0
+    is rendered into it."""
+    n, (obs_dim, goal_dim), space = envs.num_envs, env_dims(envs.single_observation_space), envs.single_action_space
+    E = -(-n_episodes // n) * n
+    shapes = [(T + 1, obs_dim), (T + 1, goal_dim), (goal_dim,), (T, *space.shape), (T, *space.shape), (T,)]
+    out = Episodes(*(np.zeros((E, *shape), np.float32) for shape in shapes), np.zeros(E, bool), np.zeros(E, bool))
+    for i in (slice(j, j + n) for j in range(0, E, n)):
         o, _ = envs.reset()
         out.goal[i] = o["desired_goal"]
         for t in range(T):
-            if frames is not None and r == 0:
+            if frames is not None and i.start == 0:
                 frames.append(envs.render()[0])
             out.obs[i, t], out.ag[i, t] = o["observation"], o["achieved_goal"]  # float64 -> float32 here
-            a = policy(out.obs[i, t], out.goal[i])
-            out.action[i, t], out.action_exec[i, t] = a, np.clip(a, low, high)
-            o, rew, _, _, info = envs.step(out.action_exec[i, t])
-            out.reward[i, t] = rew
+            out.action[i, t] = policy(out.obs[i, t], out.goal[i])
+            out.action_exec[i, t] = np.clip(out.action[i, t], space.low, space.high)
+            o, out.reward[i, t], _, _, info = envs.step(out.action_exec[i, t])
             out.success_any[i] |= info["is_success"] > 0
-        out.obs[i, T], out.ag[i, T] = o["observation"], o["achieved_goal"]
-        out.success[i] = info["is_success"] > 0
+        out.obs[i, T], out.ag[i, T], out.success[i] = o["observation"], o["achieved_goal"], info["is_success"] > 0
     return Episodes(*(x[:n_episodes] for x in out))
 
 
@@ -411,10 +333,10 @@ def host_mean(actor):
 
 def make_policy(actor, norm, rng, act_space, strong_exploration=False, deterministic=False):
     """Behaviour policy on the host: one mean forward per vector step for all envs, the noise from numpy."""
-    mean, std, n = host_mean(actor), np.exp(np.asarray(actor.log_std)), Norm(*map(np.asarray, norm))
+    mean, std, norm = host_mean(actor), np.exp(np.asarray(actor.log_std)), jax.tree.map(np.asarray, norm)
 
     def policy(obs, goal):
-        mu = mean(np.concatenate([normalize(obs, n.obs_mean, n.obs_std), normalize(goal, n.goal_mean, n.goal_std)], -1))
+        mu = mean(net_input(norm, obs, goal, np))
         if deterministic:
             return mu
         if not strong_exploration:
@@ -428,33 +350,33 @@ def make_policy(actor, norm, rng, act_space, strong_exploration=False, determini
     return policy
 
 
+EVAL_KEYS = ("success_rate", "success_rate_any", "episodic_return")
+
+
 def evaluate(envs, actor, norm, n_episodes, T, frames=None):
     """Success and return of the deterministic mean action over n episodes."""
     ep = run_episodes(envs, make_policy(actor, norm, None, None, deterministic=True), n_episodes, T, frames)
     return dict(
-        success_rate=float(ep.success.mean()),
-        success_rate_any=float(ep.success_any.mean()),
-        episodic_return=float(ep.reward.sum(1).mean()),
+        zip(EVAL_KEYS, map(float, (ep.success.mean(), ep.success_any.mean(), ep.reward.sum(1).mean())), strict=True)
     )
 
 
 def model_like(env_id):
-    """What --save-model writes: policy, critic and normaliser, shaped for env_id (to load a saved model into)."""
+    """What --save-model writes, policy, critic and normaliser, shaped for env_id: a saved model loads into it."""
     env = make_env(env_id)()
-    obs_dim, goal_dim = env.observation_space["observation"].shape[0], env.observation_space["desired_goal"].shape[0]
-    actor, critic, _ = build_models(obs_dim, goal_dim, env.action_space.shape[0], 1.0, jax.random.PRNGKey(0))
-    env.close()
-    return actor, critic, stats_init(obs_dim), stats_init(goal_dim)
+    (obs_dim, goal_dim), act_dim = env_dims(env.observation_space), env.action_space.shape[0]
+    actor, critic, _ = build_models(obs_dim, goal_dim, act_dim, 1.0, jax.random.PRNGKey(0))
+    return actor, critic, RunningStats.init(obs_dim), RunningStats.init(goal_dim)
 
 
 def evaluate_model(env_id, model, seed, n_episodes):
-    """A saved model's evaluation on an env of its own seeded `seed`: --save-model records it, --eval-model repeats it."""
+    """Evaluation on an env of its own seeded `seed`: what --save-model records and --eval-model repeats."""
     envs = gym.vector.SyncVectorEnv([make_env(env_id)], autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     envs.reset(seed=seed)
     actor, _, obs_stats, goal_stats = model
-    result = evaluate(envs, actor, norm_params(obs_stats, goal_stats), n_episodes, gym.spec(env_id).max_episode_steps)
-    envs.close()
-    return result
+    return evaluate(
+        envs, actor, (obs_stats.params(), goal_stats.params()), n_episodes, gym.spec(env_id).max_episode_steps
+    )
 
 
 # ---------------------------------------------------------------- replay buffer of whole episodes + HER (Alg. 1)
@@ -475,14 +397,14 @@ class EpisodeBuffer(NamedTuple):
     g: np.ndarray  # [capacity, T, goal_dim]
     actions: np.ndarray  # [capacity, T, act_dim]
     rewards: np.ndarray  # [capacity, T]
-    ptr: int  # the slot the next episode goes to
-    size: int  # episodes held
-    n_added: int  # episodes ever added
+    ptr: int = 0  # the slot of the next episode
+    size: int = 0  # episodes held
+    n_added: int = 0  # episodes ever added
 
 
 def buffer_init(capacity, T, obs_dim, goal_dim, act_dim) -> EpisodeBuffer:
-    z = lambda *shape: np.zeros((capacity, *shape), np.float32)  # noqa: E731
-    return EpisodeBuffer(z(T + 1, obs_dim), z(T + 1, goal_dim), z(T, goal_dim), z(T, act_dim), z(T), 0, 0, 0)
+    z = lambda *shape: np.zeros((capacity, *shape), np.float32)
+    return EpisodeBuffer(z(T + 1, obs_dim), z(T + 1, goal_dim), z(T, goal_dim), z(T, act_dim), z(T))
 
 
 def buffer_add(buf: EpisodeBuffer, obs, ag, g, actions, rewards) -> EpisodeBuffer:
@@ -495,28 +417,23 @@ def buffer_add(buf: EpisodeBuffer, obs, ag, g, actions, rewards) -> EpisodeBuffe
 
 def filled(buf: EpisodeBuffer) -> EpisodeBuffer:
     """The episodes B holds: what a checkpoint keeps of it."""
-    return buf._replace(**{k: getattr(buf, k)[: buf.size] for k in ("obs", "ag", "g", "actions", "rewards")})
+    return EpisodeBuffer(*(x[: buf.size] for x in buf[:5]), *buf[5:])
 
 
-def random_indices(buf: EpisodeBuffer, rng, n):
-    """n transitions (episode slot, step) uniformly over the filled part of B."""
-    return rng.integers(0, buf.size, n), rng.integers(0, buf.rewards.shape[1], n)
-
-
-def recent_indices(buf: EpisodeBuffer, n):
-    """The newest n transitions of B, each once (eta = recent)."""
+def sample_indices(buf: EpisodeBuffer, rng, n, recent=False):
+    """n transitions (episode slot, step): uniformly over the filled part of B, or (eta = recent) the newest n."""
     capacity, T = buf.rewards.shape
-    flat = buf.n_added * T - n + np.arange(n)
-    flat = np.maximum(flat, buf.n_added * T - buf.size * T)  # never older than what is held
+    if not recent:
+        return rng.integers(0, buf.size, n), rng.integers(0, T, n)
+    flat = np.maximum(buf.n_added * T - n + np.arange(n), (buf.n_added - buf.size) * T)  # never older than held
     return (flat // T) % capacity, flat % T
 
 
 def her_sample(buf: EpisodeBuffer, ep, t, rng, future_p, compute_reward) -> Transition:
     """Alg. 1 / Eq. 38, `future`: with probability future_p the goal becomes the achieved goal after a step
     t' >= t of the same episode, and the reward is recomputed; otherwise the env's goal and reward are kept."""
-    T = buf.rewards.shape[1]
     relabel = rng.random(len(ep)) < future_p
-    future = t + 1 + (rng.random(len(ep)) * (T - t)).astype(np.int64)  # ag index t'+1, t' uniform in [t, T)
+    future = t + 1 + (rng.random(len(ep)) * (buf.rewards.shape[1] - t)).astype(np.int64)  # ag index t'+1, t' >= t
     goal = np.where(relabel[:, None], buf.ag[ep, future], buf.g[ep, t])
     reward = buf.rewards[ep, t].copy()
     if relabel.any():
@@ -527,27 +444,18 @@ def her_sample(buf: EpisodeBuffer, ep, t, rng, future_p, compute_reward) -> Tran
 def sample_batches(buf, rng, n_batches, batch_size, future_p, compute_reward, recent=False) -> Transition:
     """n_batches fresh HER minibatches, drawn in one vectorised call and shaped [n_batches, batch_size, ...]
     as one lax.scan input. eta = recent: the same newest transitions each time, relabelled afresh."""
-    if recent:
-        ep, t = (np.tile(i, n_batches) for i in recent_indices(buf, batch_size))
-    else:
-        ep, t = random_indices(buf, rng, n_batches * batch_size)
+    ep, t = sample_indices(buf, rng, batch_size if recent else n_batches * batch_size, recent)
+    ep, t = (np.tile(ep, n_batches), np.tile(t, n_batches)) if recent else (ep, t)
     tr = her_sample(buf, ep, t, rng, future_p, compute_reward)
     return Transition(*(x.reshape(n_batches, batch_size, *x.shape[1:]) for x in tr))
 
 
 # ---------------------------------------------------------------- critic Q_w (Alg. 2 lines 10-11)
-def tree_where(cond, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
-
-
-def q_loss(critic, x, a, y):
-    return jnp.mean((critic(x, a) - y) ** 2)  # Eq. 27
-
-
 @eqx.filter_jit
-def critic_phase(critic, critic_target, opt_state, actor, norm, batches: Transition, gamma, polyak, clip_target, opt):
+def critic_phase(critic, critic_target, opt_state, actor, norm, batches: Transition, args: Args):
     """Alg. 2 lines 10-11: one Adam step per HER minibatch of `batches`, then one Polyak update of the target."""
     params, static = eqx.partition(critic, eqx.is_array)
+    opt, gamma, polyak = optax.adam(args.critic_lr), args.gamma, args.polyak
 
     def step(carry, mb):
         params, opt_state = carry
@@ -555,15 +463,14 @@ def critic_phase(critic, critic_target, opt_state, actor, norm, batches: Transit
         # Alg. 2 line 10 as written: the CURRENT policy mean mu_theta_k(s'), no target actor. Fetch never
         # terminates (episodes only truncate), so the target always bootstraps.
         y = mb.reward + gamma * critic_target(x_next, actor(x_next))
-        if clip_target:  # a static flag: returns lie in [-1/(1-gamma), 0] for rewards in {-1, 0}
+        if args.clip_target:  # a static flag: returns lie in [-1/(1-gamma), 0] for rewards in {-1, 0}
             y = jnp.clip(y, -1.0 / (1.0 - gamma), 0.0)
-        loss, grads = eqx.filter_value_and_grad(q_loss)(
-            eqx.combine(params, static), x, mb.action, jax.lax.stop_gradient(y)
-        )
+        q_loss = lambda c: jnp.mean((c(x, mb.action) - lax.stop_gradient(y)) ** 2)  # Eq. 27
+        loss, grads = eqx.filter_value_and_grad(q_loss)(eqx.combine(params, static))
         updates, opt_state = opt.update(grads, opt_state, params)
         return (eqx.apply_updates(params, updates), opt_state), loss
 
-    (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), batches)
+    (params, opt_state), losses = lax.scan(step, (params, opt_state), batches)
     target = jax.tree.map(lambda t, w: polyak * t + (1 - polyak) * w, eqx.filter(critic_target, eqx.is_array), params)
     return eqx.combine(params, static), eqx.combine(target, static), opt_state, losses.mean()
 
@@ -574,16 +481,14 @@ def gae(rewards, values, next_values, terminated, dones, gamma, lam):
     with V(s_T) of the final observation; a terminated one does not. Returns (advantages, returns-to-go)."""
 
     def step(carry, x):
-        adv_next, ret_next = carry
-        r, v, nv, term, done = x
-        delta = r + gamma * (1 - term) * nv - v
+        (adv_next, ret_next), (r, v, nv, term, done) = carry, x
+        delta = r + gamma * (1 - term) * nv - v  # the TD error
         adv = delta + gamma * lam * (1 - done) * adv_next
         ret = r + gamma * (1 - term) * jnp.where(done, nv, ret_next)
         return (adv, ret), (adv, ret)
 
     init = (jnp.zeros_like(rewards[0]), jnp.zeros_like(rewards[0]))
-    _, (adv, ret) = jax.lax.scan(step, init, (rewards, values, next_values, terminated, dones), reverse=True)
-    return adv, ret
+    return lax.scan(step, init, (rewards, values, next_values, terminated, dones), reverse=True)[1]
 
 
 @eqx.filter_jit
@@ -592,15 +497,14 @@ def advantages(value, norm, obs, goal, rewards, gamma, lam):
     none terminates. Returns the advantages, normalised over the batch, and the returns-to-go, time-major [T, E]."""
     E, T1 = obs.shape[:2]
     v = value(net_input(norm, obs.reshape(E * T1, -1), jnp.repeat(goal, T1, 0))).reshape(E, T1)
-    zeros = jnp.zeros((T1 - 1, E))
-    done = zeros.at[-1].set(1.0)  # truncation at T: bootstrap with V(s_T) of the final observation
-    adv, ret = gae(rewards.T, v[:, :-1].T, v[:, 1:].T, zeros, done, gamma, lam)
+    zeros = jnp.zeros((T1 - 1, E))  # truncation at T: bootstrap with V(s_T) of the final observation
+    adv, ret = gae(rewards.T, v[:, :-1].T, v[:, 1:].T, zeros, zeros.at[-1].set(1.0), gamma, lam)
     return (adv - adv.mean()) / (adv.std() + 1e-8), ret
 
 
 # ---------------------------------------------------------------- policy (Alg. 2 lines 13-21, Eq. 36)
 class OnPolicyBatch(NamedTuple):
-    """D flattened to [E*T, ...]: raw obs/goal, the unclipped sampled action, the learning signal."""
+    """D flattened to [E*T, ...]: raw obs and goal, the unclipped sampled action, the learning signal."""
 
     obs: jax.Array
     goal: jax.Array
@@ -611,32 +515,28 @@ class OnPolicyBatch(NamedTuple):
 def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef):
     """Eq. 36: -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j)). Q_w is not differentiated
     (only `actor` is), and the Q term reaches the mean network only: log-std does not enter mu."""
-    logp = log_prob(actor, x, a)
+    logp = actor.log_prob(x, a)
     ratio = jnp.exp(logp - logp_old)
     clipped = jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef)
     ppo = jnp.mean(jnp.minimum(ratio * learning_signal, clipped * learning_signal))
     q = jnp.mean(critic(xq, actor(xq)))
-    aux = dict(
-        approx_kl=jnp.mean(logp_old - logp),
-        clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef),
-        ppo_objective=ppo,
-        q_objective=q,
-    )
-    return -(1 - nu) * ppo - b * q, aux
+    aux = dict(approx_kl=jnp.mean(logp_old - logp), clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef))
+    return -(1 - nu) * ppo - b * q, aux | dict(ppo_objective=ppo, q_objective=q)
 
 
 @eqx.filter_jit
-def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_goal, nu, b, clip_coef, target_kl, opt):
+def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_goal, nu, b, args: Args):
     """Alg. 2 lines 20-21: full-batch Adam steps, a fresh draw of M states from B per step (q_obs/q_goal are
     [pi_iters, M, ...]). Early stop when approx. KL > 1.5 x target (only if nu < 1)."""
     x = net_input(norm, data.obs, data.goal)
     # pi_theta_k is evaluated here with the normaliser of this update, so the first ratio is exactly 1.
-    logp_old = jax.lax.stop_gradient(log_prob(actor, x, data.action))
+    logp_old = lax.stop_gradient(actor.log_prob(x, data.action))
     params, static = eqx.partition(actor, eqx.is_array)
+    opt, loss_fn = optax.adam(args.policy_lr), eqx.filter_value_and_grad(policy_loss, has_aux=True)
 
     def step(carry, qs):
         params, opt_state, stopped = carry
-        (loss, aux), grads = eqx.filter_value_and_grad(policy_loss, has_aux=True)(
+        (loss, aux), grads = loss_fn(
             eqx.combine(params, static),
             critic,
             x,
@@ -646,18 +546,15 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
             net_input(norm, *qs),
             nu,
             b,
-            clip_coef,
+            args.clip_coef,
         )
-        stopped = stopped | ((aux["approx_kl"] > 1.5 * target_kl) & (nu < 1))
+        stopped = stopped | ((aux["approx_kl"] > 1.5 * args.target_kl) & (nu < 1))
         updates, new_opt_state = opt.update(grads, opt_state, params)
-        params, opt_state = tree_where(
-            stopped, (params, opt_state), (eqx.apply_updates(params, updates), new_opt_state)
-        )
+        new = (eqx.apply_updates(params, updates), new_opt_state)
+        params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), (params, opt_state), new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
 
-    (params, opt_state, _), (loss, aux, active) = jax.lax.scan(
-        step, (params, opt_state, jnp.array(False)), (q_obs, q_goal)
-    )
+    (params, opt_state, _), (loss, aux, active) = lax.scan(step, (params, opt_state, jnp.array(False)), (q_obs, q_goal))
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
     stats |= dict(approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)
@@ -666,24 +563,24 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
 
 # ---------------------------------------------------------------- on-policy critic V_u (Alg. 2 line 22, Eq. 32)
 @eqx.filter_jit
-def value_phase(value, opt_state, norm, obs, goal, returns, iters, opt):
-    """`iters` full-batch steps of MSE to the discounted returns-to-go."""
-    x = net_input(norm, obs, goal)
-    params, static = eqx.partition(value, eqx.is_array)
+def value_phase(value, opt_state, norm, obs, goal, returns, args: Args):
+    """v_iters full-batch steps of MSE to the discounted returns-to-go."""
+    x, (params, static) = net_input(norm, obs, goal), eqx.partition(value, eqx.is_array)
+    opt, loss_fn = optax.adam(args.vf_lr), eqx.filter_value_and_grad(lambda v: jnp.mean((v(x) - returns) ** 2))
 
     def step(carry, _):
         params, opt_state = carry
-        loss, grads = eqx.filter_value_and_grad(lambda v: jnp.mean((v(x) - returns) ** 2))(eqx.combine(params, static))
+        loss, grads = loss_fn(eqx.combine(params, static))
         updates, opt_state = opt.update(grads, opt_state, params)
         return (eqx.apply_updates(params, updates), opt_state), loss
 
-    (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), None, length=iters)
+    (params, opt_state), losses = lax.scan(step, (params, opt_state), None, length=args.v_iters)
     return eqx.combine(params, static), opt_state, losses[0]
 
 
 # ---------------------------------------------------------------- training (Alg. 2 with HER, Sec. 5.3)
 class Learner(NamedTuple):
-    """Everything Alg. 2 learns: with B, the RNGs and the envs' states, what a checkpoint holds."""
+    """Everything Alg. 2 learns: with B, the RNG and the envs' states, what a checkpoint holds."""
 
     actor: Actor
     critic: Critic
@@ -701,11 +598,9 @@ def nu_at(epoch, args) -> float:
     if args.nu_end is None or epoch < args.nu_hold_epochs:
         return args.nu
     k = (epoch - args.nu_hold_epochs) // args.nu_step_every + 1
-    return (
-        max(args.nu_end, args.nu - k * args.nu_step)
-        if args.nu_end < args.nu
-        else min(args.nu_end, args.nu + k * args.nu_step)
-    )
+    if args.nu_end < args.nu:
+        return max(args.nu_end, args.nu - k * args.nu_step)
+    return min(args.nu_end, args.nu + k * args.nu_step)
 
 
 def train(args: Args, run):
@@ -713,188 +608,99 @@ def train(args: Args, run):
     E, T = args.episodes_per_cycle, gym.spec(args.env_id).max_episode_steps
     num_cycles = args.total_timesteps // (E * T)
     # Fixed 50-step episodes, all envs reset together: no autoreset. The env processes fork before JAX starts.
-    envs, _ = make_vector_env(
-        args.env_id, args.num_envs, args.seed, gym.vector.AutoresetMode.DISABLED, args.capture_video
-    )
+    mode = gym.vector.AutoresetMode.DISABLED
+    envs, _ = make_vector_env(args.env_id, args.num_envs, args.seed, mode, args.capture_video)
     compute_reward = make_env(args.env_id)().unwrapped.compute_reward  # vectorised over a batch
-    space = envs.single_observation_space
-    obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
-    act_dim = envs.single_action_space.shape[0]
+    (obs_dim, goal_dim), act_dim = env_dims(envs.single_observation_space), envs.single_action_space.shape[0]
     actor, critic, value = build_models(obs_dim, goal_dim, act_dim, args.policy_std, jax.random.PRNGKey(args.seed))
-    pi_opt, q_opt, v_opt = optax.adam(args.policy_lr), optax.adam(args.critic_lr), optax.adam(args.vf_lr)
-    opt_init = lambda opt, net: opt.init(eqx.filter(net, eqx.is_array))  # noqa: E731
-    L = Learner(
-        actor,
-        critic,
-        critic,
-        value,
-        opt_init(pi_opt, actor),
-        opt_init(q_opt, critic),
-        opt_init(v_opt, value),
-        stats_init(obs_dim),
-        stats_init(goal_dim),
-    )  # the target critic starts as Q_w
+    init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # the kernels' Adam states
+    opts = init(args.policy_lr, actor), init(args.critic_lr, critic), init(args.vf_lr, value)
+    L = Learner(actor, critic, critic, value, *opts, RunningStats.init(obs_dim), RunningStats.init(goal_dim))
     buf = buffer_init(args.buffer_size // T, T, obs_dim, goal_dim, act_dim)  # allocated in full: it never grows
-    mib = sum(x.nbytes for x in buf[:5]) / 2**20
-    print(
-        f"replay buffer: {mib:.1f} MiB for {len(buf.rewards)} episodes ({len(buf.rewards) * T} transitions)",
-        file=sys.stderr,
-    )
+    mib, capacity = sum(x.nbytes for x in buf[:5]) / 2**20, len(buf.rewards)
+    print(f"replay buffer: {mib:.1f} MiB for {capacity} episodes ({capacity * T} transitions)", file=sys.stderr)
     rng = np.random.default_rng(args.seed)
     future_p = 1 - 1 / (1 + args.her_k) if args.her else 0.0  # Alg. 1: the share of relabelled transitions
-    start, last_eval = 0, {}
-    restored = run.begin(num_cycles * E * T, (L, buf))
+    start, last_eval, restored = 0, {}, run.begin(num_cycles * E * T, (L, buf))
     if restored:
         (L, buf), host = restored
         envs.set_attr("state", host["envs"])
-        rng.bit_generator.state = host["rng"]
-        start, last_eval = host["cycle"], host["last_eval"]
+        rng.bit_generator.state, start, last_eval = host["rng"], host["cycle"], host["last_eval"]
 
     for cycle in range(start, num_cycles):
-        epoch, global_step = cycle // args.cycles_per_epoch, (cycle + 1) * E * T
+        epoch, global_step, clock = cycle // args.cycles_per_epoch, (cycle + 1) * E * T, [time.time()]
         nu = nu_at(epoch, args)
         # Alg. 2 line 8: D, E episodes of the stochastic policy pi_theta_k
-        t0 = time.time()
-        policy = make_policy(
-            L.actor, norm_params(L.obs_stats, L.goal_stats), rng, envs.single_action_space, args.strong_exploration
-        )
-        ep = run_episodes(envs, policy, E, T)
-        t_rollout = time.time() - t0
+        space, norm = envs.single_action_space, (L.obs_stats.params(), L.goal_stats.params())
+        ep = run_episodes(envs, make_policy(L.actor, norm, rng, space, args.strong_exploration), E, T)
+        clock.append(time.time())
 
-        # Alg. 2 line 9: B = B u D, whole episodes; then App. A.4: the normaliser, from this cycle's states and
-        # HER-sampled goals
+        # Alg. 2 line 9: B = B u D; then App. A.4: the normaliser, from this cycle's states and HER-sampled goals
         buf = buffer_add(buf, ep.obs, ep.ag, np.repeat(ep.goal[:, None], T, 1), ep.action_exec, ep.reward)
         newest = (buf.ptr - E + np.arange(E)) % len(buf.rewards)
         fresh = her_sample(buf, rng.choice(newest, E * T), rng.integers(0, T, E * T), rng, future_p, compute_reward)
-        L = L._replace(obs_stats=stats_update(L.obs_stats, ep.obs), goal_stats=stats_update(L.goal_stats, fresh.goal))
-        norm = norm_params(L.obs_stats, L.goal_stats)
+        L = L._replace(obs_stats=L.obs_stats.update(ep.obs), goal_stats=L.goal_stats.update(fresh.goal))
+        norm = (L.obs_stats.params(), L.goal_stats.params())
 
         # Alg. 2 lines 10-11: critic_iters steps on HER minibatches from B, then the Polyak update
-        t0 = time.time()
         batches = sample_batches(buf, rng, args.critic_iters, args.batch_size, future_p, compute_reward)
         critic, critic_target, critic_opt, qf_loss = critic_phase(
-            L.critic,
-            L.critic_target,
-            L.critic_opt,
-            L.actor,
-            norm,
-            batches,
-            args.gamma,
-            args.polyak,
-            args.clip_target,
-            q_opt,
+            L.critic, L.critic_target, L.critic_opt, L.actor, norm, batches, args
         )
         L = L._replace(critic=critic, critic_target=critic_target, critic_opt=critic_opt)
-        t_critic = time.time() - t0
+        clock.append(time.time())
 
         # Alg. 2 line 12: GAE on D with V_u (the original goals and rewards: no hindsight for PPO)
-        t0 = time.time()
         adv, ret = advantages(L.value, norm, ep.obs, ep.goal, ep.reward, args.gamma, args.gae_lambda)
         # Alg. 2 lines 13-19 without the control variate: l = A_hat, b = nu
-        data = OnPolicyBatch(
-            ep.obs[:, :-1].reshape(E * T, obs_dim),
-            np.repeat(ep.goal, T, 0),
-            ep.action.reshape(E * T, act_dim),
-            adv.T.reshape(-1),
-        )
+        obs, goal, action = ep.obs[:, :-1].reshape(E * T, -1), np.repeat(ep.goal, T, 0), ep.action.reshape(E * T, -1)
+        data = OnPolicyBatch(obs, goal, action, adv.T.reshape(-1))
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
-        q_states = sample_batches(
-            buf, rng, args.pi_iters, args.batch_size, future_p, compute_reward, args.eta == "recent"
-        )
+        qs = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, compute_reward, args.eta == "recent")
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
         actor, actor_opt, pstats = policy_phase(
-            L.actor,
-            L.actor_opt,
-            L.critic,
-            norm,
-            data,
-            q_states.obs,
-            q_states.goal,
-            nu_j,
-            nu_j,
-            args.clip_coef,
-            args.target_kl,
-            pi_opt,
+            L.actor, L.actor_opt, L.critic, norm, data, qs.obs, qs.goal, nu_j, nu_j, args
         )
         L = L._replace(actor=actor, actor_opt=actor_opt)
-        t_policy = time.time() - t0
+        clock.append(time.time())
 
         # Alg. 2 line 22: V_u on the returns-to-go of D
-        t0 = time.time()
-        value, value_opt, v_loss = value_phase(
-            L.value, L.value_opt, norm, data.obs, data.goal, ret.T.reshape(-1), args.v_iters, v_opt
-        )
+        value, value_opt, v_loss = value_phase(L.value, L.value_opt, norm, obs, goal, ret.T.reshape(-1), args)
         L = L._replace(value=value, value_opt=value_opt)
-        t_value = time.time() - t0
+        clock.append(time.time())
 
-        # bookkeeping: the NaN guard, evaluation every epoch, the logs, checkpoints
-        losses = {"qf_loss": float(qf_loss), "value_loss": float(v_loss)} | {k: float(v) for k, v in pstats.items()}
-        run.check_finite(
-            global_step,
-            {
-                "observations": ep.obs,
-                "achieved goals": ep.ag,
-                "critic loss": losses["qf_loss"],
-                "policy loss": losses["policy_loss"],
-                "value loss": losses["value_loss"],
-                "critic parameters": L.critic,
-                "policy parameters": L.actor,
-                "value parameters": L.value,
-            },
-        )
-        epoch_end, is_eval = (
-            (cycle + 1) % args.cycles_per_epoch == 0,
-            (cycle + 1) % args.cycles_per_epoch == 0 or cycle == num_cycles - 1,
-        )
+        # Bookkeeping: the NaN guard, an evaluation every epoch, the logs, a checkpoint when due
+        losses = {f"losses/{k}": float(v) for k, v in (dict(qf_loss=qf_loss, value_loss=v_loss) | pstats).items()}
+        run.check_finite(global_step, {"observations": ep.obs, "achieved goals": ep.ag} | losses | L._asdict())
+        epoch_end = (cycle + 1) % args.cycles_per_epoch == 0
+        is_eval = epoch_end or cycle == num_cycles - 1
         if is_eval:
             frames = [] if args.capture_video else None
             last_eval = evaluate(envs, L.actor, norm, args.n_eval_episodes, T, frames)
             run.save_video(frames, global_step, envs.metadata.get("render_fps", 25))
+        row = dict(global_step=global_step, epoch=epoch, cycle=cycle) | {"charts/nu": nu} | losses
+        row |= {"charts/episodic_return": ep.reward.sum(1).mean(), "charts/success_rate": ep.success.mean()}
+        row |= {"charts/success_rate_any": ep.success_any.mean(), "charts/policy_std": np.exp(L.actor.log_std).mean()}
+        row |= {f"eval/{k}": last_eval[k] if is_eval else "" for k in EVAL_KEYS}
         run.log(
-            {
-                "global_step": global_step,
-                "epoch": epoch,
-                "cycle": cycle,
-                "charts/nu": nu,
-                "charts/episodic_return": float(ep.reward.sum(1).mean()),
-                "charts/success_rate": float(ep.success.mean()),
-                "charts/success_rate_any": float(ep.success_any.mean()),
-            }
-            | {
-                f"eval/{k}": last_eval[k] if is_eval else ""
-                for k in ("success_rate", "success_rate_any", "episodic_return")
-            }
-            | {f"losses/{k}": v for k, v in losses.items()}
-            | {
-                "charts/policy_std": float(np.exp(np.asarray(L.actor.log_std)).mean()),
-                "time/rollout": t_rollout,
-                "time/critic": t_critic,
-                "time/policy": t_policy,
-                "time/value": t_value,
-            }
+            row | dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock), strict=True))
         )
-        host = lambda: dict(
-            cycle=cycle + 1, last_eval=last_eval, rng=rng.bit_generator.state, envs=envs.get_attr("state")
-        )  # noqa: E731
-        run.end_round(
-            global_step,
-            epoch,
-            epoch_end,
-            lambda: ((L, filled(buf)), host(), (L.actor, L.critic, L.obs_stats, L.goal_stats)),
-        )
+        model = (L.actor, L.critic, L.obs_stats, L.goal_stats)
+        host = dict(cycle=cycle + 1, last_eval=last_eval, rng=rng.bit_generator.state)
+        snapshot = lambda: ((L, filled(buf)), host | dict(envs=envs.get_attr("state")), model)
+        run.end_round(global_step, epoch, epoch_end, snapshot)
 
     if args.save_model:
-        run.save_model((L.actor, L.critic, L.obs_stats, L.goal_stats))
+        run.save_model(model)
     envs.close()
 
 
 # ---- run plumbing: nothing below this line changes what is learned ----
-# The same text in ppgi.py, ppgi_cv.py and ppgi_her.py. It reaches the algorithm only through Args, the range
-# tables (POSITIVE, NON_NEGATIVE, FRACTIONS), ROUND, steps_per_round, resolve_env_id, resolve_args, make_env,
-# model_like, evaluate_model and train.
-SCRIPT = os.path.basename(__file__)  # a renamed copy reports its own name
-CHECKPOINT = "checkpoint.ckpt"
-SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# The same text in ppgi.py, ppgi_cv.py and ppgi_her.py. It reaches the algorithm only through Args, POSITIVE,
+# NON_NEGATIVE, FRACTIONS, ROUND, steps_per_round, resolve_env_id, resolve_args, make_env, model_like,
+# evaluate_model and train.
+SCRIPT, CHECKPOINT = os.path.basename(__file__), "checkpoint.ckpt"  # a renamed copy reports its own name
+SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU rendering costs ~25 ms a frame at 240
 SHOWN = ("charts/episodic_return", "charts/success_rate", "eval/episodic_return", "eval/success_rate", "charts/nu")
 
 
@@ -910,68 +716,73 @@ class Stopped(Exception):
         self.code = code
 
 
+class Resumable(gym.Wrapper):
+    """An env whose whole state reads and writes as `state` (MuJoCo's MjData, the time-limit counter, the env's
+    RNG), so that a resumed run continues bit for bit. Vector envs reach it with get_attr / set_attr."""
+
+    @property
+    def state(self):
+        u = self.env.unwrapped
+        return dict(
+            data=u.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=u.np_random.bit_generator.state
+        )
+
+    @state.setter
+    def state(self, s):
+        mujoco.mj_copyData(self.env.unwrapped.data, self.env.unwrapped.model, s["data"])
+        self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
+        self.env.unwrapped.np_random.bit_generator.state = s["rng"]
+
+
+def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
+    """num_envs envs (one: in this process; more: a process each), env i seeded seed + i. The env processes
+    ignore SIGINT/SIGTERM, which reach the whole process group: this process alone decides when to stop."""
+    fns = [make_env(env_id, render) for _ in range(num_envs)]
+    handlers = [signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS]
+    kw = dict(autoreset_mode=autoreset_mode) | ({} if num_envs == 1 else dict(context="fork"))
+    envs = (gym.vector.SyncVectorEnv if num_envs == 1 else gym.vector.AsyncVectorEnv)(fns, **kw)
+    for sig, h in zip(SIGNALS, handlers, strict=True):
+        signal.signal(sig, h)
+    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
+    return envs, envs.reset(seed=seed)[0]
+
+
 def check_args(args: Args) -> Args:
     """The range tables, the script's own checks and defaults (resolve_args), then what the extras need."""
-    tables = (
+    for names, ok, what in (
         (POSITIVE, lambda v: v > 0, "positive"),
         (NON_NEGATIVE, lambda v: v >= 0, ">= 0"),
         (FRACTIONS, lambda v: 0 <= v <= 1, "in [0, 1]"),
-    )
-    for names, ok, what in tables:
-        for name in names:
-            v = getattr(args, name)
+    ):
+        for name, v in ((name, getattr(args, name)) for name in names):
             if v is not None and not ok(v):
                 raise UsageError(f"--{name.replace('_', '-')} must be {what}, got {v}")
     args = resolve_args(args)
-    if args.capture_video:
-        render_check(args.env_id)
+    if args.capture_video:  # render a frame and load the encoder in a forked child: EGL made here would hang the envs
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL (a GPU, or Mesa's CPU renderer); or osmesa
+        ours, theirs = multiprocessing.Pipe()
+        proc = multiprocessing.get_context("fork").Process(target=render_check, args=(args.env_id, theirs))
+        proc.start()
+        proc.join()
+        err = ours.recv() if ours.poll() else f"the check died with exit code {proc.exitcode}"
+        if err:
+            raise UsageError(f"--capture-video cannot render or encode (MUJOCO_GL={os.environ['MUJOCO_GL']}): {err}")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs Weights & Biases: pip install wandb")
     return args
 
 
-def render_check(env_id):
-    """Render one frame and load the mp4 encoder in a forked child: an EGL context made in this process would
-    hang the env processes forked after it."""
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL (a GPU, or Mesa's CPU renderer); or osmesa
-    ctx = multiprocessing.get_context("fork")
-    ours, theirs = ctx.Pipe()
+def render_check(env_id, conn):
+    try:
+        env = make_env(env_id, render=True)()
+        env.reset(seed=0)
+        env.render()
+        env.close()
+        import imageio_ffmpeg  # noqa: F401 - writes the mp4 files
 
-    def child():
-        try:
-            env = make_env(env_id, render=True)()
-            env.reset(seed=0)
-            env.render()
-            env.close()
-            import imageio_ffmpeg  # noqa: F401, PLC0415 - writes the mp4 files
-
-            theirs.send("")
-        except Exception as e:
-            theirs.send(f"{type(e).__name__}: {e}".splitlines()[0])
-
-    proc = ctx.Process(target=child)
-    proc.start()
-    proc.join()
-    err = ours.recv() if ours.poll() else f"the check died with exit code {proc.exitcode}"
-    if err:
-        raise UsageError(f"--capture-video cannot render or encode (MUJOCO_GL={os.environ['MUJOCO_GL']}): {err}")
-
-
-def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
-    """num_envs envs (one: in this process, more: one process each), env i seeded seed + i. The env processes
-    ignore SIGINT/SIGTERM, which reach the whole process group: this process alone decides when to stop."""
-    fns = [make_env(env_id, render) for _ in range(num_envs)]
-    handlers = [signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS]
-    envs = (
-        gym.vector.SyncVectorEnv(fns, autoreset_mode=autoreset_mode)
-        if num_envs == 1
-        else gym.vector.AsyncVectorEnv(fns, autoreset_mode=autoreset_mode, context="fork")
-    )
-    for sig, h in zip(SIGNALS, handlers):
-        signal.signal(sig, h)
-    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
-    obs, _ = envs.reset(seed=seed)
-    return envs, obs
+        conn.send("")
+    except Exception as e:
+        conn.send(f"{type(e).__name__}: {e}".splitlines()[0])
 
 
 def write_atomic(path, write, mode="wb"):
@@ -992,74 +803,57 @@ def save_model(path, model):
 
 
 def put_arrays(arrays, like):
-    """A checkpoint's arrays in the structure of `like` (a replay buffer's were saved to its filled rows)."""
+    """A checkpoint's arrays in the structure of `like` (a replay buffer's were saved to their filled rows)."""
     leaves, static = eqx.partition(like, eqx.is_array_like)
     flat, treedef = jax.tree.flatten(leaves)
-
-    def fits(a, x):
-        shape = np.shape(x)
-        return a.dtype == np.asarray(x).dtype and (
-            a.shape == shape or (a.ndim > 0 and a.shape[1:] == shape[1:] and len(a) <= shape[0])
-        )
-
-    def put(a, x):
-        if a.shape != np.shape(x):
-            a = np.concatenate([a, np.zeros((len(x) - len(a), *a.shape[1:]), a.dtype)])
-        return jnp.asarray(a) if isinstance(x, jax.Array) else a if isinstance(x, np.ndarray) else a.item()
-
+    fits = lambda a, x: (
+        a.dtype == np.asarray(x).dtype
+        and (a.shape == np.shape(x) or (a.ndim > 0 and a.shape[1:] == np.shape(x)[1:] and len(a) <= len(x)))
+    )
     if len(arrays) != len(flat) or not all(map(fits, arrays, flat)):
         raise UsageError("the checkpoint's arrays do not fit this run's networks and buffer")
-    return eqx.combine(jax.tree.unflatten(treedef, list(map(put, arrays, flat))), static)
+    pad = lambda a, x: (
+        a if a.shape == np.shape(x) else np.concatenate([a, np.zeros((len(x) - len(a), *a.shape[1:]), a.dtype)])
+    )
+    like_x = lambda a, x: jnp.asarray(a) if isinstance(x, jax.Array) else a if isinstance(x, np.ndarray) else a.item()
+    return eqx.combine(
+        jax.tree.unflatten(treedef, [like_x(pad(a, x), x) for a, x in zip(arrays, flat, strict=True)]), static
+    )
 
 
-class Run:
+class Run(contextlib.ExitStack):
     """A run folder (config.json, progress.csv, TensorBoard events, checkpoint, models/, videos/), the progress
-    bar, SIGINT/SIGTERM and the NaN guard. train() calls begin, check_finite, save_video, log, end_round and
-    save_model."""
+    bar, SIGINT/SIGTERM and the NaN guard; what it opens closes when the `with` block ends. train() calls begin,
+    check_finite, save_video, log, end_round and save_model."""
 
     def __init__(self, args: Args, run_dir=None, saved=None):
+        super().__init__()
         self.args, self.saved, self.signum = args, saved, None
-        self.writer = self.csv = self.bar = self.previous = self.wandb = None
         if run_dir is None:
-            name = f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"  # no module:
-            run_dir = os.path.join("runs", name)
+            run_dir = os.path.join(
+                "runs", f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"
+            )
             try:
                 os.makedirs(run_dir)
-                save_json(
-                    os.path.join(run_dir, "config.json"),
-                    asdict(args) | dict(script=SCRIPT, steps_per_round=steps_per_round(args)),
-                )
+                save_json(os.path.join(run_dir, "config.json"), asdict(args) | dict(script=SCRIPT))
             except OSError as e:
                 raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
-        self.dir, self.path = run_dir, os.path.join(run_dir, CHECKPOINT)
-        self.step = saved["global_step"] if saved else 0
+        self.dir, self.path, self.per_round = run_dir, os.path.join(run_dir, CHECKPOINT), steps_per_round(args)
         self.ckpt_step = saved["global_step"] if saved else None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        if self.previous:
-            for sig, h in self.previous.items():
-                signal.signal(sig, h)
-        for x in (self.bar, self.writer, self.csv):
-            if x is not None:
-                x.close()
-        if self.wandb is not None:
-            self.wandb.finish()
+        self.step = self.ckpt_step or 0
 
     def begin(self, total_steps, like):
         """Open the logs and the progress bar and take over SIGINT/SIGTERM. Resuming, return the checkpoint's
-        (tree shaped like `like`, host state) and cut progress.csv back to the checkpoint; else None."""
+        (tree shaped like `like`, host state), and cut progress.csv back to the checkpoint; else None."""
         a, s, self.total = self.args, self.saved, total_steps
         restored = (put_arrays(s["arrays"], like), s["host"]) if s else None
         csv_path = os.path.join(self.dir, "progress.csv")
         if s:
             os.truncate(csv_path, s["progress_bytes"])  # rows logged after the checkpoint are redone, identically
         if a.track:
-            import wandb  # noqa: PLC0415 - optional: checked in check_args
+            import wandb  # optional: checked in check_args
 
-            name, self.wandb = os.path.basename(self.dir), wandb
+            name = os.path.basename(self.dir)
             wandb.init(
                 project=a.wandb_project_name,
                 entity=a.wandb_entity,
@@ -1070,24 +864,22 @@ class Run:
                 resume="allow",
                 save_code=True,
             )
-        self.writer = SummaryWriter(self.dir, purge_step=self.step + 1 if s else None)  # drop events past it
+            self.callback(wandb.finish)
+        self.writer = self.enter_context(SummaryWriter(self.dir, purge_step=self.step + 1 if s else None))
         if not s:
-            self.writer.add_text(
-                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(a).items())
-            )
-        self.csv = open(csv_path, "a" if s else "w", newline="")
+            table = "\n".join(f"|{k}|{v}|" for k, v in asdict(a).items())
+            self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+        self.csv = self.enter_context(open(csv_path, "a" if s else "w", newline=""))
         self.columns = s["columns"] if s else None
         self.rows = csv.DictWriter(self.csv, self.columns) if s else None
-        n = steps_per_round(a)
         print(
-            f"{a.env_id}: {total_steps // n} {ROUND}s x {n} steps, {a.num_envs} envs, nu={a.nu}, run folder "
-            f"{self.dir}" + (f", resumed at step {self.step}" if s else ""),
+            f"{a.env_id}: {total_steps // self.per_round} {ROUND}s x {self.per_round} steps, {a.num_envs} envs, "
+            f"nu={a.nu}, run folder {self.dir}" + (f", resumed at step {self.step}" if s else ""),
             file=sys.stderr,
         )
-        self.bar = tqdm(
-            total=total_steps, initial=self.step, unit="step", disable=not sys.stderr.isatty(), dynamic_ncols=True
-        )
-        self.previous = {sig: signal.signal(sig, self.on_signal) for sig in SIGNALS}
+        self.bar = self.enter_context(tqdm(total=total_steps, initial=self.step, disable=not sys.stderr.isatty()))
+        for sig in SIGNALS:
+            self.callback(signal.signal, sig, signal.signal(sig, self.on_signal))
         self.start = time.time() - (s["elapsed"] if s else 0.0)
         return restored
 
@@ -1101,40 +893,36 @@ class Run:
             os._exit(128 + signum)
         self.signum = signum
 
-    def where(self, step):
-        return f"at step {step} ({ROUND} {step // steps_per_round(self.args) - 1})"
+    def at(self, step):
+        return f"at step {step} ({ROUND} {step // self.per_round - 1})"
 
     def check_finite(self, step, named):
         """A NaN or inf stops the run before its round is logged or checkpointed: the last checkpoint stays good."""
         for name, x in named.items():
             if not all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(eqx.filter(x, eqx.is_array_like))):
-                kept = (
-                    f"the last good checkpoint is {self.path} (step {self.ckpt_step})"
-                    if self.ckpt_step
-                    else "no checkpoint was written"
-                )
+                kept = f"the last good checkpoint is {self.path} (step {self.ckpt_step})" if self.ckpt_step else ""
                 raise Stopped(
-                    f"error: NaN or inf in the {name} {self.where(step)}; stopped, nothing saved from "
-                    f"this {ROUND}; {kept}",
+                    f"error: NaN or inf in the {name} {self.at(step)}; stopped, nothing saved from this "
+                    f"{ROUND}; {kept or 'no checkpoint was written'}",
                     1,
                 )
 
     def save_video(self, frames, step, fps):
-        if not frames:
-            return
-        import imageio  # noqa: PLC0415 - only --capture-video writes videos
+        if frames:
+            import imageio  # only --capture-video writes videos
 
-        os.makedirs(os.path.join(self.dir, "videos"), exist_ok=True)
-        path = os.path.join(self.dir, "videos", f"eval_{step:09d}.mp4")
-        with warnings.catch_warnings():  # ffmpeg starts by fork + exec, which JAX's fork warning cannot tell apart
-            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-            imageio.mimwrite(f"{path}.tmp.mp4", frames, fps=fps)
-        os.replace(f"{path}.tmp.mp4", path)
+            path = os.path.join(self.dir, "videos", f"eval_{step:09d}.mp4")
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            with warnings.catch_warnings():  # ffmpeg starts by fork + exec, which JAX's fork warning cannot tell apart
+                warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+                imageio.mimwrite(f"{path}.tmp.mp4", frames, fps=fps)
+            os.replace(f"{path}.tmp.mp4", path)
 
     def log(self, row):
         """One row of progress.csv and of TensorBoard scalars (the keys with a slash), and the progress bar."""
         wall = time.time() - self.start
-        row = row | {"wall_time": round(wall, 3), "charts/SPS": int(row["global_step"] / wall)}
+        row = {k: v.item() if isinstance(v, np.generic | np.ndarray | jax.Array) else v for k, v in row.items()}
+        row |= {"wall_time": round(wall, 3), "charts/SPS": int(row["global_step"] / wall)}
         for k, v in row.items():
             if "/" in k and v != "":
                 self.writer.add_scalar(k, v, row["global_step"])
@@ -1145,23 +933,22 @@ class Run:
         self.rows.writerow(row)
         self.csv.flush()
         self.bar.update(row["global_step"] - self.step)
-        self.step = row["global_step"]
-        shown = {k: row[k] for k in SHOWN if row.get(k, "") != ""}
+        self.step, shown = row["global_step"], {k: row[k] for k in SHOWN if row.get(k, "") != ""}
         self.bar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in shown.items()} | {"SPS": row["charts/SPS"]})
         if self.bar.disable and any(k.startswith("eval/") and v != "" for k, v in row.items()):
+            text = " ".join(f"{k}={v:.3f}" for k, v in shown.items())
             print(
-                f"{ROUND} {self.step // steps_per_round(self.args) - 1} step {self.step}: "
-                + " ".join(f"{k}={v:.3f}" for k, v in shown.items())
-                + f" SPS={row['charts/SPS']}",
+                f"{ROUND} {self.step // self.per_round - 1} step {self.step}: {text} SPS={row['charts/SPS']}",
                 file=sys.stderr,
             )
 
     def end_round(self, step, epoch, epoch_end, snapshot):
-        """Checkpoint every checkpoint-every epochs, at the end, and on SIGINT/SIGTERM, which then stops the run.
-        `snapshot()` gives (tree of arrays, host state, model) only when a checkpoint is written."""
+        """Checkpoint every checkpoint-every epochs, at the end and on SIGINT/SIGTERM, which then stops the run.
+        `snapshot()` gives (tree of arrays, host state, model), taken only when a checkpoint is written."""
         every, last = self.args.checkpoint_every, step >= self.total
         if self.signum or (every and (last or (epoch_end and (epoch + 1) % every == 0))):
             tree, host, model = snapshot()
+            arrays = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))]
             state = dict(
                 script=SCRIPT,
                 config=asdict(self.args),
@@ -1170,7 +957,7 @@ class Run:
                 progress_bytes=os.path.getsize(self.csv.name),
                 columns=self.columns,
                 host=host,
-                arrays=[np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))],
+                arrays=arrays,
             )
             write_atomic(self.path, lambda f: pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL))
             self.ckpt_step = step
@@ -1179,16 +966,15 @@ class Run:
                 save_model(os.path.join(self.dir, "models", f"model_{step:09d}.eqx"), model)
         if self.signum and not last:
             raise Stopped(
-                f"{signal.Signals(self.signum).name} {self.where(step)}: checkpoint written; resume with: "
+                f"{signal.Signals(self.signum).name} {self.at(step)}: checkpoint written; resume with: "
                 f"python {SCRIPT} --resume {self.dir}",
                 128 + self.signum,
             )
 
     def save_model(self, model):
         """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
-        path = os.path.join(self.dir, "model.eqx")
+        a, path = self.args, os.path.join(self.dir, "model.eqx")
         save_model(path, model)
-        a = self.args
         result = evaluate_model(a.env_id, model, a.seed, a.n_eval_episodes)
         save_json(path[:-4] + ".json", dict(seed=a.seed, n_eval_episodes=a.n_eval_episodes) | result)
         print(f"model saved to {path}", file=sys.stderr)
@@ -1209,17 +995,15 @@ def read_config(run_dir) -> dict:
 
 def load_run(args: Args, argv):
     """--resume RUN_DIR: the run's own config.json and checkpoint, all checked before anything is touched."""
-    run_dir = args.resume
-    given = [a.split("=")[0] for a in argv if a.startswith("--") and a.split("=")[0] != "--resume"]
+    run_dir, given = args.resume, [a.split("=")[0] for a in argv if a.startswith("--") and not a.startswith("--resume")]
     if given:
         raise UsageError(f"--resume continues a run with its own config.json; drop {given[0]}")
     if not os.path.isdir(run_dir):
         raise UsageError(f"no run folder {run_dir}")
-    cfg = read_config(run_dir)
+    cfg, path = read_config(run_dir), os.path.join(run_dir, CHECKPOINT)
     missing = [f.name for f in fields(Args) if f.name not in cfg]
     if missing:
         raise UsageError(f"{run_dir}/config.json has no {missing[0]}: it was written by another version of {SCRIPT}")
-    path = os.path.join(run_dir, CHECKPOINT)
     if not os.path.isfile(path):
         raise UsageError(f"no checkpoint in {run_dir}: nothing to resume (see --checkpoint-every)")
     try:
@@ -1230,31 +1014,30 @@ def load_run(args: Args, argv):
         raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
     if script != SCRIPT:
         raise UsageError(f"{path} was written by {script}, not {SCRIPT}")
-    for k in (f.name for f in fields(Args)):
-        if theirs.get(k) != cfg[k]:
-            raise UsageError(
-                f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, config.json says {cfg[k]!r}"
-            )
+    k = next((f.name for f in fields(Args) if theirs.get(f.name) != cfg[f.name]), None)
+    if k:
+        raise UsageError(
+            f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, config.json says {cfg[k]!r}"
+        )
     args = check_args(Args(**{f.name: cfg[f.name] for f in fields(Args)}))
-    n = steps_per_round(args)
-    if saved["global_step"] >= args.total_timesteps // n * n:
+    if saved["global_step"] >= args.total_timesteps // steps_per_round(args) * steps_per_round(args):
         raise UsageError(f"{run_dir} has finished ({saved['global_step']} steps); nothing to resume")
     return args, run_dir, saved
 
 
 def evaluate_saved(args: Args):
     """--eval-model PATH: the saved model of a run (its config.json beside it) evaluated with --seed."""
-    path = args.eval_model
+    path, n = args.eval_model, args.n_eval_episodes
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
-    if not args.n_eval_episodes > 0:
-        raise UsageError(f"--n-eval-episodes must be positive, got {args.n_eval_episodes}")
+    if not n > 0:
+        raise UsageError(f"--n-eval-episodes must be positive, got {n}")
     folder = os.path.dirname(os.path.abspath(path))  # the run folder, or its models/ (--keep-checkpoints)
     cfg = read_config(os.path.dirname(folder) if os.path.basename(folder) == "models" else folder)
     try:  # the evaluation written at save time (model.json), if it used the same seed and episodes
         with open(path[:-4] + ".json") as f:
             saved = json.load(f)
-        saved = saved if (saved["seed"], saved["n_eval_episodes"]) == (args.seed, args.n_eval_episodes) else {}
+        saved = saved if (saved["seed"], saved["n_eval_episodes"]) == (args.seed, n) else {}
     except (OSError, ValueError, KeyError, TypeError):
         saved = {}
     env_id = resolve_env_id(cfg["env_id"])
@@ -1262,12 +1045,9 @@ def evaluate_saved(args: Args):
         model = eqx.tree_deserialise_leaves(path, model_like(env_id))
     except Exception as e:  # a truncated or foreign file
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
-    result = evaluate_model(env_id, model, args.seed, args.n_eval_episodes)
-    text = lambda r: " ".join(f"{k}={r[k]:.3f}" for k in result)  # noqa: E731
-    print(
-        f"{env_id} {path}: {text(result)} over {args.n_eval_episodes} episodes"
-        + (f" (at save time, same seeds: {text(saved)})" if saved else "")
-    )
+    result = evaluate_model(env_id, model, args.seed, n)
+    text = lambda r: " ".join(f"{k}={r[k]:.3f}" for k in result)
+    print(f"{env_id} {path}: {text(result)} over {n} episodes" + (f" (at save time: {text(saved)})" if saved else ""))
     return result
 
 

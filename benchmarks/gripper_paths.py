@@ -3,8 +3,8 @@ of training.
 
 For each saved model (one panel each): a few deterministic episodes (the mean action) from the same seeded
 starts, drawn in the table's x-y plane: the gripper's path (obs[:3], dashed), the object's path (the
-achieved goal, solid), the gripper's start (star, as the thesis), the object's start (square) and the goal (circle). The same seed gives every
-panel the same starts and goals, so the panels differ only in the policy.
+achieved goal, solid), the gripper's start (star, as the thesis), the object's start (square) and the goal
+(circle). The same seed gives every panel the same starts and goals, so the panels differ only in the policy.
 
     python benchmarks/gripper_paths.py --sweep fig10 --budget small      # the models benchmarks/sweep.py saved
     python benchmarks/gripper_paths.py runs/<run>/models/model_*.eqx     # any saved ppgi_her.py models
@@ -15,6 +15,7 @@ A model is a `model.eqx` of `ppgi_her.py --save-model` (config.json beside it) o
 `RUN_DIR/models/model_<step>.eqx` (config.json in RUN_DIR); a folder stands for every model in it. Writes
 the PNG and, beside it, a CSV of the paths (model, episode, t, gripper x y z, object x y z, goal x y z).
 """
+
 import argparse
 import csv
 import glob
@@ -22,8 +23,6 @@ import json
 import os
 import re
 import sys
-
-import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -67,12 +66,19 @@ def config_of(path):
     raise UsageError(f"no config.json beside {path} or in its parent folder")
 
 
+def episode_steps(cfg):
+    """The run's fixed episode length T (50 for Fetch); ppgi_her.py, imported first, registers the Fetch envs."""
+    import gymnasium as gym  # noqa: PLC0415
+
+    return gym.spec(cfg["env_id"]).max_episode_steps
+
+
 def global_step_of(path, cfg):
     """The env steps a model was trained for: from a snapshot's name, else the run's whole budget."""
     m = re.search(r"model_(\d+)\.eqx$", path)
     if m:
         return int(m.group(1))
-    unit = cfg["episodes_per_cycle"] * cfg["episode_steps"]
+    unit = cfg["episodes_per_cycle"] * episode_steps(cfg)
     return cfg["total_timesteps"] // unit * unit
 
 
@@ -80,22 +86,26 @@ def load(ph, path, cfg, envs):
     """The actor and normaliser of a saved model, rebuilt as ppgi_her.evaluate_saved does."""
     import equinox as eqx  # noqa: PLC0415
     import jax  # noqa: PLC0415
+
     sp = envs.single_observation_space
     od, gd, ad = sp["observation"].shape[0], sp["desired_goal"].shape[0], envs.single_action_space.shape[0]
     actor, critic, _ = ph.build_models(od, gd, ad, cfg["policy_std"], jax.random.PRNGKey(0))
     try:
         actor, _, obs_stats, goal_stats = eqx.tree_deserialise_leaves(
-            path, (actor, critic, ph.stats_init(od), ph.stats_init(gd)))
+            path, (actor, critic, ph.RunningStats.init(od), ph.RunningStats.init(gd))
+        )
     except Exception as e:  # a truncated file, or one of another env's shapes
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
-    return actor, ph.norm_params(obs_stats, goal_stats)
+    return actor, (obs_stats.params(), goal_stats.params())
 
 
 def paths_of(ph, model, cfg, n_episodes, seed):
     """n deterministic episodes of one model from the envs seeded `seed`: gripper, object, goal per step."""
     import gymnasium as gym  # noqa: PLC0415
+
     env_id = ph.resolve_env_id(cfg["env_id"])
-    envs = ph.make_vector_env(env_id, 1, seed)  # one env: episode i starts from the same state in every panel
+    # one env: episode i starts from the same state in every panel
+    envs, _ = ph.make_vector_env(env_id, 1, seed, gym.vector.AutoresetMode.DISABLED)
     try:
         actor, norm = load(ph, model, cfg, envs)
         policy = ph.make_policy(actor, norm, None, envs.single_action_space, deterministic=True)
@@ -107,8 +117,10 @@ def paths_of(ph, model, cfg, n_episodes, seed):
 
 def draw(panels, out_png, title):
     import matplotlib  # noqa: PLC0415
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
+
     n = len(panels)
     fig, axes = plt.subplots(1, n, figsize=(max(4.4 * n, 9.0), 4.6), squeeze=False)
     for ax, (name, (grip, obj, goal, success)) in zip(axes[0], panels):
@@ -117,18 +129,20 @@ def draw(panels, out_png, title):
             ax.plot(grip[e, :, 0], grip[e, :, 1], "--", color=c, lw=1, alpha=0.8)
             ax.plot(obj[e, :, 0], obj[e, :, 1], "-", color=c, lw=2)
             ax.plot(*grip[e, 0, :2], "*", color=c, ms=13, mec="black", mew=0.5)  # the thesis' markers: star start,
-            ax.plot(*goal[e, :2], "o", color=c, ms=8, mec="black", mew=0.5)      # circle goal
+            ax.plot(*goal[e, :2], "o", color=c, ms=8, mec="black", mew=0.5)  # circle goal
             ax.plot(*obj[e, 0, :2], "s", color=c, ms=6, mfc="white")
         ax.set_title(f"{name}\n{int(success.sum())}/{len(success)} episodes end at the goal", fontsize=9)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
-    handles = [plt.Line2D([], [], ls="--", color="gray", label="gripper path"),
-               plt.Line2D([], [], ls="-", lw=2, color="gray", label="object path"),
-               plt.Line2D([], [], ls="", marker="*", ms=11, color="gray", mec="black", label="gripper start"),
-               plt.Line2D([], [], ls="", marker="s", mfc="white", color="gray", label="object start"),
-               plt.Line2D([], [], ls="", marker="o", color="gray", mec="black", label="goal")]
+    handles = [
+        plt.Line2D([], [], ls="--", color="gray", label="gripper path"),
+        plt.Line2D([], [], ls="-", lw=2, color="gray", label="object path"),
+        plt.Line2D([], [], ls="", marker="*", ms=11, color="gray", mec="black", label="gripper start"),
+        plt.Line2D([], [], ls="", marker="s", mfc="white", color="gray", label="object start"),
+        plt.Line2D([], [], ls="", marker="o", color="gray", mec="black", label="goal"),
+    ]
     fig.legend(handles=handles, loc="lower center", ncol=5, fontsize=8, frameon=False, handlelength=1.8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
@@ -140,6 +154,7 @@ def parse(argv):
     class Parser(argparse.ArgumentParser):
         def error(self, message):
             raise UsageError(message)
+
     p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("models", nargs="*", help="model .eqx files, or folders holding them")
     p.add_argument("--sweep", help="take the models of this sweep.py experiment (e.g. fig10)")
@@ -166,6 +181,7 @@ def main(argv=None):
         args = parse(sys.argv[1:] if argv is None else argv)
         if args.sweep:
             import sweep  # noqa: PLC0415
+
             if args.sweep not in sweep.EXPERIMENTS or args.budget not in ("small", "full"):
                 raise UsageError(f"unknown experiment or budget: {args.sweep} {args.budget}")
             results = os.path.abspath(args.results_dir or sweep.RESULTS)
@@ -173,8 +189,10 @@ def main(argv=None):
             for r in sweep.make_runs(args.sweep, args.budget, results):
                 got = sweep.progress_of(r.folder) if sweep.is_complete(r) else None
                 if got is None:
-                    raise UsageError(f"{args.sweep} {args.budget}: run {r.label!r} seed {r.seed} is not complete; "
-                                     f"run benchmarks/sweep.py {args.sweep} --budget {args.budget} first")
+                    raise UsageError(
+                        f"{args.sweep} {args.budget}: run {r.label!r} seed {r.seed} is not complete; "
+                        f"run benchmarks/sweep.py {args.sweep} --budget {args.budget} first"
+                    )
                 run_models = find_models([got[2]])
                 models += [m for m in run_models if m not in models]
             out = args.out or os.path.join(results, f"{args.sweep}_{args.budget}_gripper.png")  # not sweep.py's own PNG
@@ -182,6 +200,7 @@ def main(argv=None):
             models = find_models(args.models)
             out = args.out or "gripper_paths.png"
         import ppgi_her as ph  # noqa: PLC0415
+
         entries = []
         for m in models:
             cfg = config_of(m)
@@ -195,21 +214,32 @@ def main(argv=None):
         panels, rows = [], []
         for step, m, cfg in entries:
             grip, obj, goal, success = paths_of(ph, m, cfg, args.episodes, args.seed)
-            cycles = step // (cfg["episodes_per_cycle"] * cfg["episode_steps"])
+            cycles = step // (cfg["episodes_per_cycle"] * episode_steps(cfg))
             name = f"{cfg['env_id']} nu={cfg['nu']}: after {cycles} updates ({step:,} steps)"
             panels.append((name, (grip, obj, goal, success)))
             shown = os.path.relpath(m, ROOT) if os.path.abspath(m).startswith(ROOT + os.sep) else os.path.abspath(m)
             for e in range(len(goal)):
                 for t in range(grip.shape[1]):
-                    rows.append(dict(model=shown, global_step=step, episode=e, t=t,
-                                     **{f"gripper_{a}": round(float(grip[e, t, i]), 5) for i, a in enumerate("xyz")},
-                                     **{f"object_{a}": round(float(obj[e, t, i]), 5) for i, a in enumerate("xyz")},
-                                     **{f"goal_{a}": round(float(goal[e, i]), 5) for i, a in enumerate("xyz")},
-                                     success=int(success[e])))
+                    rows.append(
+                        dict(
+                            model=shown,
+                            global_step=step,
+                            episode=e,
+                            t=t,
+                            **{f"gripper_{a}": round(float(grip[e, t, i]), 5) for i, a in enumerate("xyz")},
+                            **{f"object_{a}": round(float(obj[e, t, i]), 5) for i, a in enumerate("xyz")},
+                            **{f"goal_{a}": round(float(goal[e, i]), 5) for i, a in enumerate("xyz")},
+                            success=int(success[e]),
+                        )
+                    )
             print(f"{m}: {step} steps, {int(success.sum())}/{len(success)} at the goal", file=sys.stderr)
         os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-        draw(panels, out, f"Fig. 10: gripper and object paths in the x-y plane, {args.episodes} deterministic "
-                          f"episodes from env seed {args.seed}")
+        draw(
+            panels,
+            out,
+            f"Fig. 10: gripper and object paths in the x-y plane, {args.episodes} deterministic "
+            f"episodes from env seed {args.seed}",
+        )
         out_csv = os.path.splitext(out)[0] + "_paths.csv"
         with open(out_csv, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))

@@ -6,7 +6,10 @@ in how the loop runs (XLA's scan vs Python dispatch per step), not in the update
 
     python benchmarks/kernels.py            # HalfCheetah-v5 shapes (obs 17, act 6), ppgi.py's kernels
 """
+
 import argparse
+import dataclasses
+import math
 import os
 import sys
 import time
@@ -37,61 +40,81 @@ def timed(fn, repeat=3):
 
 
 def setup(n_buffer=100_000, steps=4000):
-    actor, critic, value = ppgi.build_models(OD, AD, -0.5, jax.random.PRNGKey(0))
+    actor, critic, value = ppgi.build_models(OD, AD, math.exp(-0.5), jax.random.PRNGKey(0))
     k = jax.random.split(jax.random.PRNGKey(1), 4)
     buf = ppgi.buffer_init(1_000_000, OD, AD)
-    buf = ppgi.buffer_add(buf, ppgi.Transition(jax.random.normal(k[0], (n_buffer, OD)), jax.random.uniform(k[1], (n_buffer, AD)),
-                                               jax.random.normal(k[2], (n_buffer,)), jax.random.normal(k[3], (n_buffer, OD)),
-                                               jnp.zeros(n_buffer)))
-    data = ppgi.OnPolicyBatch(np.asarray(buf.data.obs[:steps]), np.asarray(buf.data.action[:steps]),
-                              np.asarray(buf.data.reward[:steps]))
+    buf = ppgi.buffer_add(
+        buf,
+        ppgi.Transition(
+            jax.random.normal(k[0], (n_buffer, OD)),
+            jax.random.uniform(k[1], (n_buffer, AD)),
+            jax.random.normal(k[2], (n_buffer,)),
+            jax.random.normal(k[3], (n_buffer, OD)),
+            jnp.zeros(n_buffer),
+        ),
+    )
+    data = ppgi.OnPolicyBatch(
+        np.asarray(buf.data.obs[:steps]), np.asarray(buf.data.action[:steps]), np.asarray(buf.data.reward[:steps])
+    )
     return actor, critic, value, buf, data
 
 
+def with_(**kw):
+    """ppgi.py's defaults (Adam 1e-3 / 3e-4 / 1e-3, gamma 0.99, polyak 0.999, clip 0.2, target KL 0.01, eta
+    random) with these iteration counts and batch sizes: the kernels' static argument."""
+    return dataclasses.replace(ppgi.Args(), **kw)
+
+
 def critic_fn(actor, critic, buf, iters, batch, per_iter):
-    opt = optax.adam(1e-3)
-    state = opt.init(eqx.filter(critic, eqx.is_array))
+    args = with_(critic_iters=iters, batch_size=batch)
+    state = optax.adam(args.critic_lr).init(eqx.filter(critic, eqx.is_array))
     keys = jax.random.split(jax.random.PRNGKey(2), iters)
 
     def fused():
-        return ppgi.critic_phase(critic, critic, state, actor, buf, keys[0], iters, batch, 0.99, 0.999, opt)
+        return ppgi.critic_phase(critic, critic, state, actor, buf, keys[0], args)
 
     def looped():
+        one = with_(critic_iters=1, batch_size=batch)
         c, t, s = critic, critic, state
         for k in keys:
-            c, t, s, loss = ppgi.critic_phase(c, t, s, actor, buf, k, 1, batch, 0.99, 0.999, opt)
+            c, t, s, loss = ppgi.critic_phase(c, t, s, actor, buf, k, one)
         return c, loss
+
     return looped if per_iter else fused
 
 
 def policy_fn(actor, critic, buf, data, iters, m, per_iter):
-    opt = optax.adam(3e-4)
-    state = opt.init(eqx.filter(actor, eqx.is_array))
+    args = with_(pi_iters=iters, policy_batch_size=m)
+    state = optax.adam(args.policy_lr).init(eqx.filter(actor, eqx.is_array))
     nu = jnp.float32(1.0)  # nu = 1: no KL early stop, every iteration runs
 
     def fused():
-        return ppgi.policy_phase(actor, state, critic, data, buf, jax.random.PRNGKey(3), nu, nu, iters, m, False, 0.2, 0.01, opt)
+        return ppgi.policy_phase(actor, state, critic, data, buf, jax.random.PRNGKey(3), nu, nu, args)
 
     def looped():
+        one = with_(pi_iters=1, policy_batch_size=m)
         a, s = actor, state
         for k in jax.random.split(jax.random.PRNGKey(3), iters):
-            a, s, st = ppgi.policy_phase(a, s, critic, data, buf, k, nu, nu, 1, m, False, 0.2, 0.01, opt)
+            a, s, st = ppgi.policy_phase(a, s, critic, data, buf, k, nu, nu, one)
         return a, st
+
     return looped if per_iter else fused
 
 
 def value_fn(value, data, iters, per_iter):
-    opt = optax.adam(1e-3)
-    state = opt.init(eqx.filter(value, eqx.is_array))
+    args = with_(v_iters=iters)
+    state = optax.adam(args.vf_lr).init(eqx.filter(value, eqx.is_array))
 
     def fused():
-        return ppgi.value_phase(value, state, data.obs, data.signal, iters, opt)
+        return ppgi.value_phase(value, state, data.obs, data.learning_signal, args)
 
     def looped():
+        one = with_(v_iters=1)
         v, s = value, state
         for _ in range(iters):
-            v, s, loss = ppgi.value_phase(v, s, data.obs, data.signal, 1, opt)
+            v, s, loss = ppgi.value_phase(v, s, data.obs, data.learning_signal, one)
         return v, loss
+
     return looped if per_iter else fused
 
 
@@ -101,23 +124,42 @@ def main():
     ap.add_argument("--pi-iters", type=int, default=80)
     a = ap.parse_args()
     actor, critic, value, buf, data = setup()
-    print(f"machine: {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}; ppgi.py kernels, "
-          f"HalfCheetah shapes (obs {OD}, act {AD})\n")
-    print("| phase | iterations | fused s (compile s) | per-iteration s | fused us/iter | per-iteration us/iter | speed-up |")
+    print(
+        f"machine: {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}; ppgi.py kernels, "
+        f"HalfCheetah shapes (obs {OD}, act {AD})\n"
+    )
+    print(
+        "| phase | iterations | fused s (compile s) | per-iteration s | fused us/iter | per-iteration us/iter "
+        "| speed-up |"
+    )
     print("|---|---|---|---|---|---|---|")
-    phases = [("critic (batch 64)", a.critic_iters, lambda p: critic_fn(actor, critic, buf, a.critic_iters, 64, p)),
-              ("policy (D 4000, M 4000)", a.pi_iters, lambda p: policy_fn(actor, critic, buf, data, a.pi_iters, 4000, p)),
-              ("V (D 4000)", a.pi_iters, lambda p: value_fn(value, data, a.pi_iters, p))]
+    phases = [
+        ("critic (batch 64)", a.critic_iters, lambda p: critic_fn(actor, critic, buf, a.critic_iters, 64, p)),
+        ("policy (D 4000, M 4000)", a.pi_iters, lambda p: policy_fn(actor, critic, buf, data, a.pi_iters, 4000, p)),
+        ("V (D 4000)", a.pi_iters, lambda p: value_fn(value, data, a.pi_iters, p)),
+    ]
     for name, iters, make in phases:
         f_first, f = timed(make(False))
         _, p = timed(make(True), repeat=1)
-        print(f"| {name} | {iters} | {f:.3f} ({f_first - f:.2f}) | {p:.3f} | {1e6 * f / iters:.0f} | "
-              f"{1e6 * p / iters:.0f} | {p / f:.1f}x |", flush=True)
+        print(
+            f"| {name} | {iters} | {f:.3f} ({f_first - f:.2f}) | {p:.3f} | {1e6 * f / iters:.0f} | "
+            f"{1e6 * p / iters:.0f} | {p / f:.1f}x |",
+            flush=True,
+        )
 
     print("\nCritic phase (fused) against batch size and iterations:\n")
     print("| batch | iterations | s | us/iter | us/iter/sample |")
     print("|---|---|---|---|---|")
-    for batch, iters in [(64, 1000), (64, 4000), (256, 1000), (1024, 1000), (4096, 1000), (256, 40), (1024, 40), (4096, 40)]:
+    for batch, iters in [
+        (64, 1000),
+        (64, 4000),
+        (256, 1000),
+        (1024, 1000),
+        (4096, 1000),
+        (256, 40),
+        (1024, 40),
+        (4096, 40),
+    ]:
         _, t = timed(critic_fn(actor, critic, buf, iters, batch, False))
         print(f"| {batch} | {iters} | {t:.3f} | {1e6 * t / iters:.0f} | {1e6 * t / iters / batch:.2f} |", flush=True)
 

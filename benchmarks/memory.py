@@ -5,12 +5,15 @@ random data (so every page is touched), and written as a checkpoint as the scrip
 the buffer's bytes, the process's resident memory before and after, and the checkpoint's size and write and
 read times. Usage: python benchmarks/memory.py [--buffer-size 1000000]
 """
+
 import argparse
 import os
+import pickle
 import sys
 import tempfile
 import time
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -39,13 +42,42 @@ def measure(name, make, fill, save, load):
         load(path)
         t_read = time.time() - t
         size = os.path.getsize(path) / 2**20
-    print(f"{name}: buffer arrays {buffer_mib(buf):.1f} MiB; resident memory +{r1 - r0:.0f} MiB when full; "
-          f"checkpoint {size:.1f} MiB, written in {t_write:.2f} s, read in {t_read:.2f} s")
+    print(
+        f"{name}: buffer arrays {buffer_mib(buf):.1f} MiB; resident memory +{r1 - r0:.0f} MiB when full; "
+        f"checkpoint {size:.1f} MiB, written in {t_write:.2f} s, read in {t_read:.2f} s"
+    )
 
 
 def buffer_mib(buf):
-    arrays = ppgi_her.buffer_arrays(buf) if isinstance(buf, ppgi_her.EpisodeBuffer) else buf.data
+    arrays = buf[:5] if isinstance(buf, ppgi_her.EpisodeBuffer) else buf.data
     return sum(x.nbytes for x in arrays) / 2**20
+
+
+def save_checkpoint(script):
+    """A checkpoint as the script's Run.end_round writes one, with an empty learner: the buffer cut to its
+    filled rows, one pickle written atomically."""
+
+    def save(path, buf):
+        tree = ((), script.filled(buf))
+        arrays = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))]
+        state = dict(
+            script=script.SCRIPT,
+            config={},
+            global_step=0,
+            elapsed=0.0,
+            progress_bytes=0,
+            columns=None,
+            host={},
+            arrays=arrays,
+        )
+        script.write_atomic(path, lambda f: pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL))
+
+    return save
+
+
+def read_checkpoint(path):
+    with open(path, "rb") as f:
+        return pickle.load(f)
 
 
 def main():
@@ -53,31 +85,54 @@ def main():
     ap.add_argument("--buffer-size", type=int, default=1_000_000)
     n = ap.parse_args().buffer_size
     rng = np.random.default_rng(0)
-    header = dict(config={}, global_step=0)
 
     # ppgi_her.py, FetchPush-v4: obs 25, goal 3, action 4, 50-step episodes
     T = 50
 
     def her_fill(buf):
-        for i in range(0, buf.capacity, 500):
-            k = min(500, buf.capacity - i)
-            buf.add(rng.random((k, T + 1, 25), np.float32), rng.random((k, T + 1, 3), np.float32),
-                    rng.random((k, T, 3), np.float32), rng.random((k, T, 4), np.float32), rng.random((k, T), np.float32))
+        capacity = len(buf.rewards)
+        for i in range(0, capacity, 500):
+            k = min(500, capacity - i)
+            buf = ppgi_her.buffer_add(
+                buf,
+                rng.random((k, T + 1, 25), np.float32),
+                rng.random((k, T + 1, 3), np.float32),
+                rng.random((k, T, 3), np.float32),
+                rng.random((k, T, 4), np.float32),
+                rng.random((k, T), np.float32),
+            )
         return buf
-    measure(f"ppgi_her.py FetchPush-v4, {n} transitions", lambda: ppgi_her.EpisodeBuffer(n // T, T, 25, 3, 4), her_fill,
-            lambda p, b: ppgi_her.save_checkpoint(p, header, (), b, {}), ppgi_her.read_checkpoint)
+
+    measure(
+        f"ppgi_her.py FetchPush-v4, {n} transitions",
+        lambda: ppgi_her.buffer_init(n // T, T, 25, 3, 4),
+        her_fill,
+        save_checkpoint(ppgi_her),
+        read_checkpoint,
+    )
 
     # ppgi.py / ppgi_cv.py, HalfCheetah-v5: obs 17, action 6; kept on the device
     def loco_fill(buf):
         for i in range(0, n, 100_000):
             k = min(100_000, n - i)
-            batch = ppgi.Transition(rng.random((k, 17), np.float32), rng.random((k, 6), np.float32),
-                                    rng.random(k, np.float32), rng.random((k, 17), np.float32), np.zeros(k, np.float32))
+            batch = ppgi.Transition(
+                rng.random((k, 17), np.float32),
+                rng.random((k, 6), np.float32),
+                rng.random(k, np.float32),
+                rng.random((k, 17), np.float32),
+                np.zeros(k, np.float32),
+            )
             buf = ppgi.buffer_add(buf, batch)
         jax.block_until_ready(buf)
         return buf
-    measure(f"ppgi.py HalfCheetah-v5, {n} transitions", lambda: ppgi.buffer_init(n, 17, 6), loco_fill,
-            lambda p, b: ppgi.save_checkpoint(p, header, (), b, {}), ppgi.read_checkpoint)
+
+    measure(
+        f"ppgi.py HalfCheetah-v5, {n} transitions",
+        lambda: ppgi.buffer_init(n, 17, 6),
+        loco_fill,
+        save_checkpoint(ppgi),
+        read_checkpoint,
+    )
 
 
 if __name__ == "__main__":

@@ -28,10 +28,14 @@ kept and skipped; any other run folder (killed, failed, another budget) is delet
 unless its script is still alive on this machine (a killed sweep whose local job lives on: left alone).
 A failed run is reported with the last line of its log.txt and the sweep exits 1.
 """
+
 import argparse
+import contextlib
 import csv
+import functools
 import glob
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -54,21 +58,21 @@ class UsageError(Exception):
 @dataclass
 class Budget:
     seeds: tuple
-    flags: dict            # flags shared by every run of the experiment at this budget (--total-timesteps among them)
-    note: str = ""         # how it deviates from the thesis, printed by --list
+    flags: dict  # flags shared by every run of the experiment at this budget (--total-timesteps among them)
+    note: str = ""  # how it deviates from the thesis, printed by --list
 
 
 @dataclass
 class Experiment:
     title: str
     env_id: str
-    metric: str                    # the progress.csv column plotted (an eval column)
-    runs: dict                     # label -> (script, {flag: value}); value None is a bare switch
-    panels: dict                   # panel title -> labels drawn in it
-    budgets: dict                  # "small" / "full" -> Budget
-    threshold: float = None        # summary: first step where a seed's metric reaches it
+    metric: str  # the progress.csv column plotted (an eval column)
+    runs: dict  # label -> (script, {flag: value}); value None is a bare switch
+    panels: dict  # panel title -> labels drawn in it
+    budgets: dict  # "small" / "full" -> Budget
+    threshold: float = None  # summary: first step where a seed's metric reaches it
     per_run: dict = field(default_factory=dict)  # label -> {budget: {flag: value}} overrides (e.g. a run's length)
-    only: dict = field(default_factory=dict)     # label -> the budgets it runs at (default: all)
+    only: dict = field(default_factory=dict)  # label -> the budgets it runs at (default: all)
 
 
 # FetchReach: the thesis' cycle is 50 episodes and 10 cycles per epoch (25k steps per epoch, ~40 epochs to
@@ -84,7 +88,9 @@ _SNAPSHOTS = {"--save-model": None, "--keep-checkpoints": None, "--checkpoint-ev
 EXPERIMENTS = {
     "fig8": Experiment(
         title="Fig. 8: hindsight PPGI on FetchReach-v4, nu sweep with and without HER",
-        env_id="FetchReach-v4", metric="eval/success_rate", threshold=0.9,
+        env_id="FetchReach-v4",
+        metric="eval/success_rate",
+        threshold=0.9,
         runs={
             "nu=0 (PPO)": ("ppgi_her.py", {"--nu": 0.0}),
             "nu=0.4": ("ppgi_her.py", {"--nu": 0.4}),
@@ -92,90 +98,158 @@ EXPERIMENTS = {
             "nu=1": ("ppgi_her.py", {"--nu": 1.0}),
             "nu=1, no HER": ("ppgi_her.py", {"--nu": 1.0, "--no-her": None}),
         },
-        panels={"Fig. 8a: with HER": ["nu=0 (PPO)", "nu=0.4", "nu=0.8", "nu=1"],
-                "Fig. 8b: nu=1 without HER (with HER for reference)": ["nu=1", "nu=1, no HER"]},
+        panels={
+            "Fig. 8a: with HER": ["nu=0 (PPO)", "nu=0.4", "nu=0.8", "nu=1"],
+            "Fig. 8b: nu=1 without HER (with HER for reference)": ["nu=1", "nu=1, no HER"],
+        },
         budgets={
-            "small": Budget((1, 2, 3), {"--env-id": "FetchReach-v4", "--total-timesteps": 70_000, **_FETCH_SMALL},
-                            "10 episodes x 4 cycles per epoch (thesis: 50 x 10), 70k steps, 3 seeds"),
-            "full": Budget((1, 2, 3, 4, 5), {"--env-id": "FetchReach-v4", "--total-timesteps": 1_250_000},
-                           "thesis: 50 epochs of 10 cycles x 50 episodes, batch 256, 5 seeds"),
-        }),
+            "small": Budget(
+                (1, 2, 3),
+                {"--env-id": "FetchReach-v4", "--total-timesteps": 70_000, **_FETCH_SMALL},
+                "10 episodes x 4 cycles per epoch (thesis: 50 x 10), 70k steps, 3 seeds",
+            ),
+            "full": Budget(
+                (1, 2, 3, 4, 5),
+                {"--env-id": "FetchReach-v4", "--total-timesteps": 1_250_000},
+                "thesis: 50 epochs of 10 cycles x 50 episodes, batch 256, 5 seeds",
+            ),
+        },
+    ),
     "fig5": Experiment(
         title="Fig. 5a: PPGI on HalfCheetah-v5, nu sweep",
-        env_id="HalfCheetah-v5", metric="eval/episodic_return",
-        runs={"nu=0 (PPO)": ("ppgi.py", {"--nu": 0.0}),
-              "nu=0.2": ("ppgi.py", {"--nu": 0.2}),
-              "nu=1": ("ppgi.py", {"--nu": 1.0})},
+        env_id="HalfCheetah-v5",
+        metric="eval/episodic_return",
+        runs={
+            "nu=0 (PPO)": ("ppgi.py", {"--nu": 0.0}),
+            "nu=0.2": ("ppgi.py", {"--nu": 0.2}),
+            "nu=1": ("ppgi.py", {"--nu": 1.0}),
+        },
         panels={"Fig. 5a: HalfCheetah-v5": ["nu=0 (PPO)", "nu=0.2", "nu=1"]},
         budgets={
-            "small": Budget((1, 2, 3), {"--env-id": "HalfCheetah-v5", "--total-timesteps": 80_000,
-                                        "--eval-every": 2, "--n-eval-episodes": 5},
-                            "80k steps = 20 epochs of 4000, eval (5 episodes) every 2 epochs, 3 seeds"),
-            "full": Budget((1, 2, 3, 4, 5), {"--env-id": "HalfCheetah-v5", "--total-timesteps": 1_000_000,
-                                             "--eval-every": 1},
-                           "250 epochs of 4 episodes x 1000 steps (the script's default length), 5 seeds"),
-        }),
+            "small": Budget(
+                (1, 2, 3),
+                {"--env-id": "HalfCheetah-v5", "--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5},
+                "80k steps = 20 epochs of 4000, eval (5 episodes) every 2 epochs, 3 seeds",
+            ),
+            "full": Budget(
+                (1, 2, 3, 4, 5),
+                {"--env-id": "HalfCheetah-v5", "--total-timesteps": 1_000_000, "--eval-every": 1},
+                "250 epochs of 4 episodes x 1000 steps (the script's default length), 5 seeds",
+            ),
+        },
+    ),
     "fig6": Experiment(
         title="Fig. 6: HalfCheetah-v5 at nu=0.2, control variate and eta",
-        env_id="HalfCheetah-v5", metric="eval/episodic_return",
-        runs={"no CV, random": ("ppgi.py", {"--nu": 0.2}),
-              "CV, random": ("ppgi_cv.py", {"--nu": 0.2}),
-              "no CV, recent": ("ppgi.py", {"--nu": 0.2, "--eta": "recent"}),
-              "CV, recent": ("ppgi_cv.py", {"--nu": 0.2, "--eta": "recent"})},
+        env_id="HalfCheetah-v5",
+        metric="eval/episodic_return",
+        runs={
+            "no CV, random": ("ppgi.py", {"--nu": 0.2}),
+            "CV, random": ("ppgi_cv.py", {"--nu": 0.2}),
+            "no CV, recent": ("ppgi.py", {"--nu": 0.2, "--eta": "recent"}),
+            "CV, recent": ("ppgi_cv.py", {"--nu": 0.2, "--eta": "recent"}),
+        },
         only={"CV, recent": ("full",)},
-        panels={"Fig. 6a: control variate (eta random)": ["no CV, random", "CV, random"],
-                "Fig. 6a: eta random against recent": ["no CV, random", "no CV, recent", "CV, random", "CV, recent"]},
+        panels={
+            "Fig. 6a: control variate (eta random)": ["no CV, random", "CV, random"],
+            "Fig. 6a: eta random against recent": ["no CV, random", "no CV, recent", "CV, random", "CV, recent"],
+        },
         budgets={
-            "small": Budget((1, 2), {"--env-id": "HalfCheetah-v5", "--total-timesteps": 80_000,
-                                     "--eval-every": 2, "--n-eval-episodes": 5},
-                            "as fig5 small but 2 seeds; CV with recent sampling left out (to fit the machine)"),
-            "full": Budget((1, 2, 3, 4, 5), {"--env-id": "HalfCheetah-v5", "--total-timesteps": 1_000_000,
-                                             "--eval-every": 1},
-                           "as fig5 full, M = 4000, 5 seeds"),
-        }),
+            "small": Budget(
+                (1, 2),
+                {"--env-id": "HalfCheetah-v5", "--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5},
+                "as fig5 small but 2 seeds; CV with recent sampling left out (to fit the machine)",
+            ),
+            "full": Budget(
+                (1, 2, 3, 4, 5),
+                {"--env-id": "HalfCheetah-v5", "--total-timesteps": 1_000_000, "--eval-every": 1},
+                "as fig5 full, M = 4000, 5 seeds",
+            ),
+        },
+    ),
     "fig12": Experiment(
         title="Fig. 12b / 11b: hindsight PPGI on FetchPush-v4, nu=0.8 against nu=1 (batch 1024)",
-        env_id="FetchPush-v4", metric="eval/success_rate", threshold=0.5,
-        runs={"nu=0.8": ("ppgi_her.py", {"--nu": 0.8, **_SNAPSHOTS}),  # its seed 1 is fig10's run
-              "nu=1": ("ppgi_her.py", {"--nu": 1.0})},
+        env_id="FetchPush-v4",
+        metric="eval/success_rate",
+        threshold=0.5,
+        runs={
+            "nu=0.8": ("ppgi_her.py", {"--nu": 0.8, **_SNAPSHOTS}),  # its seed 1 is fig10's run
+            "nu=1": ("ppgi_her.py", {"--nu": 1.0}),
+        },
         panels={"Fig. 12b / 11b: FetchPush-v4, batch 1024": ["nu=0.8", "nu=1"]},
         budgets={
-            "small": Budget((1, 2), {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000,
-                                     "--batch-size": 1024, **_FETCH_SMALL},
-                            "10 episodes x 4 cycles per epoch, 40k steps (thesis: 1000 epochs of 40k), 2 seeds"),
-            "full": Budget((1, 2, 3), {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000_000,
-                                       "--batch-size": 1024},
-                           "thesis: 1000 epochs of 16 cycles x 50 episodes, batch 1024, 3 seeds"),
-        }),
+            "small": Budget(
+                (1, 2),
+                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000, "--batch-size": 1024, **_FETCH_SMALL},
+                "10 episodes x 4 cycles per epoch, 40k steps (thesis: 1000 epochs of 40k), 2 seeds",
+            ),
+            "full": Budget(
+                (1, 2, 3),
+                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000_000, "--batch-size": 1024},
+                "thesis: 1000 epochs of 16 cycles x 50 episodes, batch 1024, 3 seeds",
+            ),
+        },
+    ),
     # A toy sweep for the tests and for checking a set-up in seconds (not a thesis figure).
     "smoke": Experiment(
-        title="smoke test: InvertedPendulum-v5, tiny budget", env_id="InvertedPendulum-v5",
+        title="smoke test: InvertedPendulum-v5, tiny budget",
+        env_id="InvertedPendulum-v5",
         metric="eval/episodic_return",
         runs={"nu=0.2": ("ppgi.py", {"--nu": 0.2})},
         panels={"smoke": ["nu=0.2"]},
-        budgets={b: Budget((1,), {"--env-id": "InvertedPendulum-v5", "--total-timesteps": 400,
-                                  "--steps-per-epoch": 200, "--critic-iters": 5, "--pi-iters": 2, "--v-iters": 2,
-                                  "--policy-batch-size": 64, "--n-eval-episodes": 1, "--eval-every": 1,
-                                  "--num-envs": 1}, "2 epochs of 200 steps") for b in ("small", "full")}),
+        budgets={
+            b: Budget(
+                (1,),
+                {
+                    "--env-id": "InvertedPendulum-v5",
+                    "--total-timesteps": 400,
+                    "--steps-per-epoch": 200,
+                    "--critic-iters": 5,
+                    "--pi-iters": 2,
+                    "--v-iters": 2,
+                    "--policy-batch-size": 64,
+                    "--n-eval-episodes": 1,
+                    "--eval-every": 1,
+                    "--num-envs": 1,
+                },
+                "2 epochs of 200 steps",
+            )
+            for b in ("small", "full")
+        },
+    ),
     # Fig. 10: saved FetchPush policies at points of one run, drawn by benchmarks/gripper_paths.py. At the small
     # budget it is fig12's nu=0.8 seed 1 (the same command: one run serves both). At the full budget the
     # thesis' Fig. 10 setting (Sec. 6.3.2: nu = 1 as Fig. 9, std 0.6, batch 256) for 1600 cycles, with an epoch
     # of 100 cycles so that snapshots fall after 1400, 1500 and 1600 updates (cycles).
     "fig10": Experiment(
         title="Fig. 10: FetchPush-v4 policies at points of training (models for gripper_paths.py)",
-        env_id="FetchPush-v4", metric="eval/success_rate",
+        env_id="FetchPush-v4",
+        metric="eval/success_rate",
         runs={"FetchPush run": ("ppgi_her.py", {"--nu": 0.8, **_SNAPSHOTS})},
-        per_run={"FetchPush run": {"full": {"--nu": 1.0, "--policy-std": 0.6, "--batch-size": 256,
-                                            "--cycles-per-epoch": 100, "--checkpoint-every": 1}}},
+        per_run={
+            "FetchPush run": {
+                "full": {
+                    "--nu": 1.0,
+                    "--policy-std": 0.6,
+                    "--batch-size": 256,
+                    "--cycles-per-epoch": 100,
+                    "--checkpoint-every": 1,
+                }
+            }
+        },
         panels={"Fig. 10 run": ["FetchPush run"]},
         budgets={
-            "small": Budget((1,), {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000,
-                                   "--batch-size": 1024, **_FETCH_SMALL},
-                            "fig12 small's nu=0.8 seed 1, snapshots every 10k steps (20 updates)"),
-            "full": Budget((1,), {"--env-id": "FetchPush-v4", "--total-timesteps": 4_000_000},
-                           "nu=1, std 0.6, batch 256, 1600 cycles of 2500 steps, snapshots every 100 cycles; "
-                           "draw 1400/1500/1600"),
-        }),
+            "small": Budget(
+                (1,),
+                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000, "--batch-size": 1024, **_FETCH_SMALL},
+                "fig12 small's nu=0.8 seed 1, snapshots every 10k steps (20 updates)",
+            ),
+            "full": Budget(
+                (1,),
+                {"--env-id": "FetchPush-v4", "--total-timesteps": 4_000_000},
+                "nu=1, std 0.6, batch 256, 1600 cycles of 2500 steps, snapshots every 100 cycles; draw 1400/1500/1600",
+            ),
+        },
+    ),
 }
 
 
@@ -206,9 +280,8 @@ def make_runs(name, budget, results_dir, seeds=None):
         merged = {**b.flags, **flags, **exp.per_run.get(label, {}).get(budget, {})}
         key = json.dumps([script, sorted((k, str(v)) for k, v in merged.items())])
         h = hashlib.sha1(key.encode()).hexdigest()[:10]
-        for seed in (seeds or b.seeds):
-            folder = os.path.join(results_dir, "runs", budget,
-                                  f"{script[:-3]}__{merged['--env-id']}__{h}__s{seed}")
+        for seed in seeds or b.seeds:
+            folder = os.path.join(results_dir, "runs", budget, f"{script[:-3]}__{merged['--env-id']}__{h}__s{seed}")
             runs.append(Run(name, label, script, merged, seed, folder))
     return runs
 
@@ -229,6 +302,17 @@ def progress_of(folder):
     return cfg, rows, run_dir
 
 
+@functools.cache
+def episode_steps(env_id):
+    """The fixed episode length T of a ppgi_her.py task (50 for Fetch), from its gymnasium spec."""
+    import gymnasium as gym  # noqa: PLC0415 - only a ppgi_her.py run's config needs it
+
+    with contextlib.redirect_stderr(io.StringIO()):  # its import prints a notice about the Adroit envs
+        import gymnasium_robotics  # noqa: PLC0415
+    gym.register_envs(gymnasium_robotics)
+    return gym.spec(env_id).max_episode_steps
+
+
 def is_complete(run):
     """The run's progress.csv ends at its budget (whole cycles or epochs), and model.eqx is there if asked for."""
     got = progress_of(run.folder)
@@ -236,7 +320,8 @@ def is_complete(run):
         return False
     cfg, rows, run_dir = got
     total = int(run.flags["--total-timesteps"])
-    unit = cfg["episodes_per_cycle"] * cfg["episode_steps"] if "episode_steps" in cfg else cfg["steps_per_epoch"]
+    her = "episodes_per_cycle" in cfg  # a ppgi_her.py run: whole cycles of fixed-length episodes
+    unit = cfg["episodes_per_cycle"] * episode_steps(cfg["env_id"]) if her else cfg["steps_per_epoch"]
     try:
         last = int(rows[-1]["global_step"]) if rows else -1
     except (KeyError, ValueError):
@@ -268,8 +353,11 @@ def slurm_argv(run, cpus):
     argv = run.argv()
     if "--num-envs" in run.flags:
         return argv
-    per_round = (int(run.flags.get("--episodes-per-cycle", 50)) if run.script == "ppgi_her.py"
-                 else int(run.flags.get("--steps-per-epoch", 4000)))
+    per_round = (
+        int(run.flags.get("--episodes-per-cycle", 50))
+        if run.script == "ppgi_her.py"
+        else int(run.flags.get("--steps-per-epoch", 4000))
+    )
     return argv + ["--num-envs", str(max(d for d in range(1, cpus + 1) if per_round % d == 0))]
 
 
@@ -287,14 +375,19 @@ def still_running(folder):
 
 def make_executor(args, budget):
     import submitit  # noqa: PLC0415 - --list and --collect-only need no job engine
+
     folder = os.path.join(args.results_dir, "submitit", budget)
     if args.cluster == "slurm":
         try:
             ex = submitit.AutoExecutor(folder=folder, cluster="slurm")
         except RuntimeError as e:  # no srun / sbatch on this machine
             raise UsageError(f"--cluster slurm: {e}") from None
-        params = dict(timeout_min=args.timeout_min, cpus_per_task=args.cpus_per_task, name="ppgi_sweep",
-                      slurm_array_parallelism=args.array_parallelism)
+        params = dict(
+            timeout_min=args.timeout_min,
+            cpus_per_task=args.cpus_per_task,
+            name="ppgi_sweep",
+            slurm_array_parallelism=args.array_parallelism,
+        )
         if args.partition:
             params["slurm_partition"] = args.partition
         if args.mem_gb:
@@ -375,10 +468,21 @@ def collect(name, budget, results_dir, seeds=None):
             continue
         for p in got[1]:
             if p.get(exp.metric, "") != "":
-                rows.append(dict(experiment=name, budget=budget, label=r.label, script=r.script, env_id=exp.env_id,
-                                 seed=r.seed, global_step=int(p["global_step"]), epoch=int(p["epoch"]),
-                                 metric=exp.metric, value=float(p[exp.metric]),
-                                 wall_time=float(p["wall_time"])))
+                rows.append(
+                    dict(
+                        experiment=name,
+                        budget=budget,
+                        label=r.label,
+                        script=r.script,
+                        env_id=exp.env_id,
+                        seed=r.seed,
+                        global_step=int(p["global_step"]),
+                        epoch=int(p["epoch"]),
+                        metric=exp.metric,
+                        value=float(p[exp.metric]),
+                        wall_time=float(p["wall_time"]),
+                    )
+                )
     if missing:
         print(f"{name} {budget}: {missing} runs not complete, left out", file=sys.stderr)
     if not rows:
@@ -434,13 +538,20 @@ def summarise(name, budget, rows, results_dir):
         mean = vals.mean(0)
         lo, hi = bootstrap_ci(vals)
         q = max(1, len(steps) // 4)
-        rec = dict(label=label, seeds=" ".join(map(str, seeds)), last_step=int(steps[-1]),
-                   final_mean=round(float(mean[-1]), 3), final_ci_lo=round(float(lo[-1]), 3),
-                   final_ci_hi=round(float(hi[-1]), 3), best_mean=round(float(mean.max()), 3),
-                   best_step=int(steps[mean.argmax()]), mean_over_run=round(float(mean.mean()), 3),
-                   last_quarter_mean=round(float(mean[-q:].mean()), 3),
-                   max_drop_from_best=round(float((np.maximum.accumulate(mean) - mean).max()), 3),
-                   per_seed_final=" ".join(f"{v:.3g}" for v in vals[:, -1]))
+        rec = dict(
+            label=label,
+            seeds=" ".join(map(str, seeds)),
+            last_step=int(steps[-1]),
+            final_mean=round(float(mean[-1]), 3),
+            final_ci_lo=round(float(lo[-1]), 3),
+            final_ci_hi=round(float(hi[-1]), 3),
+            best_mean=round(float(mean.max()), 3),
+            best_step=int(steps[mean.argmax()]),
+            mean_over_run=round(float(mean.mean()), 3),
+            last_quarter_mean=round(float(mean[-q:].mean()), 3),
+            max_drop_from_best=round(float((np.maximum.accumulate(mean) - mean).max()), 3),
+            per_seed_final=" ".join(f"{v:.3g}" for v in vals[:, -1]),
+        )
         if exp.threshold is not None:
             firsts = []
             for row in vals:
@@ -459,8 +570,10 @@ def summarise(name, budget, rows, results_dir):
 
 def plot(name, budget, rows, results_dir):
     import matplotlib  # noqa: PLC0415
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
+
     exp = EXPERIMENTS[name]
     n = len(exp.panels)
     fig, axes = plt.subplots(1, n, figsize=(max(5.2 * n, 9.5), 3.8), squeeze=False)
@@ -502,8 +615,12 @@ def parse(argv):
     p.add_argument("--results-dir", default=RESULTS, help="where runs, CSVs and plots go (default: %(default)s)")
     p.add_argument("--collect-only", action="store_true", help="run nothing: collect the CSV and plot again")
     p.add_argument("--list", action="store_true", help="print the experiments, their runs and budgets")
-    p.add_argument("--parallel", type=int, default=1,
-                   help="local runs at a time (default 1: each run already steps 2 env processes)")
+    p.add_argument(
+        "--parallel",
+        type=int,
+        default=1,
+        help="local runs at a time (default 1: each run already steps 2 env processes)",
+    )
     p.add_argument("--cluster", default="local", help="local (submitit's LocalExecutor) or slurm")
     p.add_argument("--partition", help="Slurm partition")
     p.add_argument("--timeout-min", type=int, default=24 * 60, help="per-run time limit in minutes")
@@ -536,8 +653,9 @@ def list_experiments():
         print(f"{name}: {exp.title}  [{exp.metric}]")
         for budget, b in exp.budgets.items():
             print(f"  {budget}: seeds {list(b.seeds)}; {b.note}")
-        for r in make_runs(name, "small", RESULTS)[::len(exp.budgets['small'].seeds)]:
-            print(f"    {r.label}: python {' '.join(os.path.relpath(a, ROOT) if i == 0 else a for i, a in enumerate(r.argv()[:-2]))}")
+        for r in make_runs(name, "small", RESULTS)[:: len(exp.budgets["small"].seeds)]:
+            argv = [os.path.relpath(a, ROOT) if i == 0 else a for i, a in enumerate(r.argv()[:-2])]
+            print(f"    {r.label}: python {' '.join(argv)}")
 
 
 def main(argv=None):

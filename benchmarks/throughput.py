@@ -4,10 +4,11 @@ For each env: (a) the raw rate of the scripts' own vector-env configuration step
 no learning; (b) the script's steady-state training rate (first update round, which compiles, reported
 apart); (c) their ratio; (d) seconds per update round split into rollout / critic / policy / V / rest.
 
-    python benchmarks/throughput.py                       # FetchPush-v4 (ppgi_her.py), HalfCheetah-v5 (ppgi.py, ppgi_cv.py)
+    python benchmarks/throughput.py                   # FetchPush-v4 (ppgi_her.py), HalfCheetah-v5 (ppgi.py, ppgi_cv.py)
     python benchmarks/throughput.py --rounds 6 --envs FetchReach-v4
     python benchmarks/throughput.py --scaling 1 2 4 8      # training steps/s against --num-envs
 """
+
 import argparse
 import csv
 import glob
@@ -25,13 +26,17 @@ sys.path.insert(0, ROOT)
 
 def raw_rate(env_id, num_envs, steps):
     """Random actions through the same vector env the training script builds."""
+    import gymnasium as gym  # noqa: PLC0415
+
     if env_id.startswith("Fetch"):
         import ppgi_her as script
-        envs = script.make_vector_env(env_id, num_envs, 0)
-        T = 50
+
+        envs, _ = script.make_vector_env(env_id, num_envs, 0, gym.vector.AutoresetMode.DISABLED)
+        T = gym.spec(env_id).max_episode_steps  # 50
     else:
         import ppgi as script
-        envs, _ = script.make_vector_env(env_id, num_envs, 0)
+
+        envs, _ = script.make_vector_env(env_id, num_envs, 0, gym.vector.AutoresetMode.SAME_STEP)
         T = None
     rng = np.random.default_rng(0)
     space = envs.single_action_space
@@ -50,11 +55,21 @@ def training(env_id, rounds, extra, script=None):
     """Run the script for `rounds` update rounds; per-round times come from its progress.csv."""
     fetch = env_id.startswith("Fetch")
     script = script or ("ppgi_her.py" if fetch else "ppgi.py")
-    per_round = (50 * int(extra[extra.index("--episodes-per-cycle") + 1]) if "--episodes-per-cycle" in extra
-                 else 2500) if fetch else 4000
+    per_round = (
+        (50 * int(extra[extra.index("--episodes-per-cycle") + 1]) if "--episodes-per-cycle" in extra else 2500)
+        if fetch
+        else 4000
+    )
     with tempfile.TemporaryDirectory() as d:
-        cmd = [sys.executable, os.path.join(ROOT, script), "--env-id", env_id,
-               "--total-timesteps", str(rounds * per_round), *extra]
+        cmd = [
+            sys.executable,
+            os.path.join(ROOT, script),
+            "--env-id",
+            env_id,
+            "--total-timesteps",
+            str(rounds * per_round),
+            *extra,
+        ]
         if fetch:
             cmd += ["--cycles-per-epoch", str(rounds + 1)]  # no evaluation inside the timed rounds
         else:
@@ -65,10 +80,18 @@ def training(env_id, rounds, extra, script=None):
         rows = list(csv.DictReader(open(glob.glob(os.path.join(d, "runs", "*", "progress.csv"))[0])))
     wall = np.diff([0.0] + [float(r["wall_time"]) for r in rows])
     steady = slice(1, len(rows) - (0 if fetch else 1))  # ppgi.py's last epoch also evaluates
-    phases = {k: np.mean([float(r[f"time/{k}"]) for r in rows[steady]]) for k in ("rollout", "critic", "policy", "value")}
+    phases = {
+        k: np.mean([float(r[f"time/{k}"]) for r in rows[steady]]) for k in ("rollout", "critic", "policy", "value")
+    }
     phases["rest"] = wall[steady].mean() - sum(phases.values())
-    return dict(script=script, sps=per_round / wall[steady].mean(), first_round=wall[0],
-                compile=wall[0] - wall[steady].mean(), round=wall[steady].mean(), **phases)
+    return dict(
+        script=script,
+        sps=per_round / wall[steady].mean(),
+        first_round=wall[0],
+        compile=wall[0] - wall[steady].mean(),
+        round=wall[steady].mean(),
+        **phases,
+    )
 
 
 def main():
@@ -89,19 +112,29 @@ def main():
                 extra = ["--num-envs", str(n)] + (["--episodes-per-cycle", "40"] if env_id.startswith("Fetch") else [])
                 raw = raw_rate(env_id, n, a.raw_steps)
                 tr = training(env_id, a.rounds, extra)
-                print(f"| {env_id} | {n} | {raw:.0f} | {tr['sps']:.0f} | {tr['sps'] / raw:.2f} | {tr['round']:.2f} | "
-                      f"{tr['rollout']:.2f} | {tr['critic'] + tr['policy'] + tr['value']:.2f} |", flush=True)
+                print(
+                    f"| {env_id} | {n} | {raw:.0f} | {tr['sps']:.0f} | {tr['sps'] / raw:.2f} | {tr['round']:.2f} | "
+                    f"{tr['rollout']:.2f} | {tr['critic'] + tr['policy'] + tr['value']:.2f} |",
+                    flush=True,
+                )
         return
     print(f"machine: {os.cpu_count()} cores; num_envs={a.num_envs}; {a.rounds} rounds per training run\n")
-    print("| env | script | raw env steps/s | training steps/s | ratio | s/round | rollout | critic | policy | V | rest | first round (compile) |")
+    print(
+        "| env | script | raw env steps/s | training steps/s | ratio | s/round | rollout | critic | policy | V | rest "
+        "| first round (compile) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for env_id, script in [(e, s) for e in a.envs for s in
-                           (["ppgi_her.py"] if e.startswith("Fetch") else ["ppgi.py", "ppgi_cv.py"])]:
+    for env_id, script in [
+        (e, s) for e in a.envs for s in (["ppgi_her.py"] if e.startswith("Fetch") else ["ppgi.py", "ppgi_cv.py"])
+    ]:
         raw = raw_rate(env_id, a.num_envs, a.raw_steps)
         tr = training(env_id, a.rounds, ["--num-envs", str(a.num_envs)], script)
-        print(f"| {env_id} | {tr['script']} | {raw:.0f} | {tr['sps']:.0f} | {tr['sps'] / raw:.2f} | {tr['round']:.2f} | "
-              f"{tr['rollout']:.2f} | {tr['critic']:.2f} | {tr['policy']:.2f} | {tr['value']:.2f} | {tr['rest']:.2f} | "
-              f"{tr['first_round']:.1f} s ({tr['compile']:.1f} s) |", flush=True)
+        print(
+            f"| {env_id} | {tr['script']} | {raw:.0f} | {tr['sps']:.0f} | {tr['sps'] / raw:.2f} | {tr['round']:.2f} | "
+            f"{tr['rollout']:.2f} | {tr['critic']:.2f} | {tr['policy']:.2f} | {tr['value']:.2f} | {tr['rest']:.2f} | "
+            f"{tr['first_round']:.1f} s ({tr['compile']:.1f} s) |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -1,21 +1,75 @@
 """Shared test helpers: the scripts live at the repository root and are imported as modules."""
+
+import atexit
+import importlib
 import os
 import shutil
 import subprocess
 import sys
+import tempfile
 
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+# One JAX compilation cache for the whole session, this process and every script it starts: the same kernels
+# at the same shapes compile once (a tiny run takes ~4 s instead of ~13 s here). Tests that count compilations
+# switch it off.
+_CACHE = tempfile.mkdtemp(prefix="ppgi-jax-cache-")
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+os.environ.update(
+    JAX_COMPILATION_CACHE_DIR=_CACHE,
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+)
+NO_CACHE = {"JAX_ENABLE_COMPILATION_CACHE": "false"}
+
 TINY = {  # a few seconds of training per run, every phase exercised
-    "ppgi_her.py": ["--env-id", "FetchPush-v4", "--total-timesteps", "300", "--episodes-per-cycle", "2",
-                    "--num-envs", "2", "--cycles-per-epoch", "2", "--critic-iters", "3", "--pi-iters", "3",
-                    "--v-iters", "3", "--batch-size", "32", "--n-eval-episodes", "2"],
-    "ppgi.py": ["--env-id", "Hopper-v5", "--total-timesteps", "600", "--steps-per-epoch", "200", "--num-envs", "2",
-                "--critic-iters", "20", "--pi-iters", "3", "--v-iters", "3", "--policy-batch-size", "64",
-                "--n-eval-episodes", "1", "--eval-every", "2"],
+    "ppgi_her.py": [
+        "--env-id",
+        "FetchPush-v4",
+        "--total-timesteps",
+        "300",
+        "--episodes-per-cycle",
+        "2",
+        "--num-envs",
+        "2",
+        "--cycles-per-epoch",
+        "2",
+        "--critic-iters",
+        "3",
+        "--pi-iters",
+        "3",
+        "--v-iters",
+        "3",
+        "--batch-size",
+        "32",
+        "--n-eval-episodes",
+        "2",
+    ],
+    "ppgi.py": [
+        "--env-id",
+        "Hopper-v5",
+        "--total-timesteps",
+        "600",
+        "--steps-per-epoch",
+        "200",
+        "--num-envs",
+        "2",
+        "--critic-iters",
+        "20",
+        "--pi-iters",
+        "3",
+        "--v-iters",
+        "3",
+        "--policy-batch-size",
+        "64",
+        "--n-eval-episodes",
+        "1",
+        "--eval-every",
+        "2",
+    ],
 }
 TINY["ppgi_cv.py"] = TINY["ppgi.py"]
 
@@ -23,13 +77,39 @@ TINY["ppgi_cv.py"] = TINY["ppgi.py"]
 def run_script(script, args, cwd, timeout=600, env=None):
     """Run a top-level script as a user would; returns the CompletedProcess."""
     path = script if os.path.isabs(script) else os.path.join(ROOT, script)
-    return subprocess.run([sys.executable, path, *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, env={**os.environ, **(env or {})})
+    return subprocess.run(
+        [sys.executable, path, *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
 
 
 @pytest.fixture
 def run(tmp_path):
     return lambda script, *args, **kw: run_script(script, list(args), kw.pop("cwd", tmp_path), **kw)
+
+
+@pytest.fixture
+def cli(tmp_path, monkeypatch, capsys):
+    """A script's main() in this process, as `python SCRIPT ARGS...` in tmp_path would run it: returns (exit code,
+    stderr). For input that is refused before anything runs, this is the process without its start-up cost."""
+
+    def call(script, *args):
+        module = importlib.import_module(script[:-3])
+        monkeypatch.chdir(tmp_path)
+        monkeypatch.setattr(sys, "argv", [script, *args])
+        capsys.readouterr()
+        try:
+            module.main()
+            code = 0
+        except SystemExit as e:
+            code = e.code
+        return code, capsys.readouterr().err
+
+    return call
 
 
 def assert_runs_copied_alone(script, args, tmp_path):
@@ -42,9 +122,16 @@ def assert_runs_copied_alone(script, args, tmp_path):
     assert os.listdir(lone / "runs")
 
 
-def assert_one_line_error(p, script, message, tmp_path):
-    """Bad input: a non-zero exit, one stderr line naming the script and the problem, nothing written."""
-    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
-    assert p.returncode != 0
-    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") and message in lines[0], p.stderr
+def assert_one_line_error(code, stderr, script, message, tmp_path):
+    """Bad input: exit code 2, one stderr line naming the script and the problem, nothing written."""
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert code == 2, stderr
+    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") and message in lines[0], stderr
+    assert not os.path.exists(tmp_path / "runs")
+
+
+def assert_refused_by_the_parser(code, stderr, tmp_path):
+    """Input tyro's parser refuses: its own message (a box, several lines), a non-zero exit, no traceback,
+    nothing written."""
+    assert code not in (0, None) and "Traceback" not in stderr and stderr.strip(), stderr
     assert not os.path.exists(tmp_path / "runs")

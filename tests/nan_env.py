@@ -1,5 +1,6 @@
 """A Hopper whose observations turn to NaN after a set number of steps (per env process), for the NaN guard.
 Used as the env id `nan_env:NaNHopper-v0` (gymnasium imports this module, found on PYTHONPATH)."""
+
 import gymnasium as gym
 import numpy as np
 from gymnasium.envs.mujoco.hopper_v5 import HopperEnv

@@ -1,10 +1,10 @@
 """The same command and seed twice on CPU gives the same progress.csv, apart from the time columns."""
+
 import csv
 import glob
 import os
 
 import pytest
-
 from conftest import TINY, run_script
 
 
@@ -13,8 +13,9 @@ def rows_without_time(script, seed, cwd):
     p = run_script(script, [*TINY[script], "--seed", str(seed)], cwd)
     assert p.returncode == 0, p.stderr
     rows = list(csv.DictReader(open(glob.glob(os.path.join(cwd, "runs", "*", "progress.csv"))[0])))
-    return [{k: v for k, v in r.items() if k not in ("wall_time", "charts/SPS") and not k.startswith("time/")}
-            for r in rows]
+    return [
+        {k: v for k, v in r.items() if k not in ("wall_time", "charts/SPS") and not k.startswith("time/")} for r in rows
+    ]
 
 
 @pytest.mark.parametrize("script", ["ppgi_her.py", "ppgi.py", "ppgi_cv.py"])

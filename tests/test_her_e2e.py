@@ -1,4 +1,5 @@
 """End-to-end runs of ppgi_her.py on the real gymnasium-robotics Fetch tasks, as a user runs it."""
+
 import csv
 import glob
 import json
@@ -6,11 +7,28 @@ import os
 import re
 
 import pytest
+from conftest import NO_CACHE, assert_one_line_error, assert_refused_by_the_parser, assert_runs_copied_alone
 
-from conftest import assert_one_line_error, assert_runs_copied_alone
-
-TINY = ["--total-timesteps", "300", "--episodes-per-cycle", "2", "--num-envs", "2", "--cycles-per-epoch", "2",
-        "--critic-iters", "3", "--pi-iters", "3", "--v-iters", "3", "--batch-size", "32", "--n-eval-episodes", "2"]
+TINY = [
+    "--total-timesteps",
+    "300",
+    "--episodes-per-cycle",
+    "2",
+    "--num-envs",
+    "2",
+    "--cycles-per-epoch",
+    "2",
+    "--critic-iters",
+    "3",
+    "--pi-iters",
+    "3",
+    "--v-iters",
+    "3",
+    "--batch-size",
+    "32",
+    "--n-eval-episodes",
+    "2",
+]
 
 
 def only_run_dir(cwd):
@@ -19,9 +37,15 @@ def only_run_dir(cwd):
     return dirs[0]
 
 
-@pytest.mark.parametrize("env_id,runs_as", [("FetchReach-v4", "FetchReach-v4"), ("FetchPush-v2", "FetchPush-v4"),
-                                            ("FetchPickAndPlace-v1", "FetchPickAndPlace-v4"),
-                                            ("FetchSlide-v4", "FetchSlide-v4")])
+@pytest.mark.parametrize(
+    "env_id,runs_as",
+    [
+        ("FetchReach-v4", "FetchReach-v4"),
+        ("FetchPush-v2", "FetchPush-v4"),
+        ("FetchPickAndPlace-v1", "FetchPickAndPlace-v4"),
+        ("FetchSlide-v4", "FetchSlide-v4"),
+    ],
+)
 def test_tiny_run_writes_outputs_and_the_saved_model_evaluates(run, tmp_path, env_id, runs_as):
     p = run("ppgi_her.py", "--env-id", env_id, "--save-model", *TINY)
     assert p.returncode == 0, p.stderr
@@ -44,8 +68,21 @@ def test_tiny_run_writes_outputs_and_the_saved_model_evaluates(run, tmp_path, en
 
 def test_options_run_together(run, tmp_path):
     """Strong exploration (A.5), no HER (Fig. 8b), eta = recent and the clipped target on one tiny run."""
-    p = run("ppgi_her.py", "--env-id", "FetchPush-v4", "--strong-exploration", "--no-her", "--eta", "recent",
-            "--clip-target", "--her-k", "4", "--nu", "1.0", *TINY)
+    p = run(
+        "ppgi_her.py",
+        "--env-id",
+        "FetchPush-v4",
+        "--strong-exploration",
+        "--no-her",
+        "--eta",
+        "recent",
+        "--clip-target",
+        "--her-k",
+        "4",
+        "--nu",
+        "1.0",
+        *TINY,
+    )
     assert p.returncode == 0, p.stderr
     cfg = json.load(open(os.path.join(only_run_dir(tmp_path), "config.json")))
     assert cfg["strong_exploration"] and not cfg["her"] and cfg["eta"] == "recent" and cfg["batch_size"] == 32
@@ -53,9 +90,23 @@ def test_options_run_together(run, tmp_path):
 
 def test_no_kernel_retraces_after_the_first_cycle(run, tmp_path):
     """Three cycles (with an eval and an nu change) compile each update kernel exactly once."""
-    p = run("ppgi_her.py", "--env-id", "FetchReach-v4", "--nu", "1.0", "--nu-end", "0.0", "--nu-hold-epochs", "0",
-            "--nu-step-every", "1", *TINY, "--cycles-per-epoch", "1",
-            env={"JAX_LOG_COMPILES": "1"})
+    p = run(
+        "ppgi_her.py",
+        "--env-id",
+        "FetchReach-v4",
+        "--nu",
+        "1.0",
+        "--nu-end",
+        "0.0",
+        "--nu-hold-epochs",
+        "0",
+        "--nu-step-every",
+        "1",
+        *TINY,
+        "--cycles-per-epoch",
+        "1",
+        env={"JAX_LOG_COMPILES": "1", **NO_CACHE},
+    )
     assert p.returncode == 0, p.stderr
     rows = list(csv.DictReader(open(os.path.join(only_run_dir(tmp_path), "progress.csv"))))
     assert [float(r["charts/nu"]) for r in rows] == pytest.approx([0.8, 0.6, 0.4])
@@ -71,12 +122,11 @@ def test_script_copied_alone_into_an_empty_folder_runs(run, tmp_path):
 BAD_INPUTS = [
     (["--nu", "1.5"], "--nu must be in [0, 1]"),
     (["--nu", "-0.1"], "--nu must be in [0, 1]"),
-    (["--nu", "abc"], "--nu"),
     (["--nu-end", "2"], "--nu-end must be in [0, 1]"),
     (["--env-id", "NoSuchEnv-v1"], "unknown env id 'NoSuchEnv-v1'"),
     (["--env-id", "HalfCheetah-v5"], "not a Fetch goal task"),
     (["--total-timesteps", "0"], "--total-timesteps must be positive"),
-    (["--total-timesteps", "1000"], "the minimum is episodes-per-cycle x 50 = 2500"),
+    (["--total-timesteps", "1000"], "--total-timesteps 1000 is below one cycle (2500 steps)"),
     (["--batch-size", "0"], "--batch-size must be positive"),
     (["--num-envs", "-2"], "--num-envs must be positive"),
     (["--num-envs", "3"], "must be a multiple of --num-envs"),
@@ -85,17 +135,24 @@ BAD_INPUTS = [
     (["--buffer-size", "100"], "must hold one cycle"),
     (["--policy-std", "0"], "--policy-std must be positive"),
     (["--her-k", "-1"], "--her-k must be >= 0"),
-    (["--eta", "oldest"], "--eta"),
-    (["--no-such-flag"], "Unrecognized options"),
     (["--eval-model", "missing/model.eqx"], "no saved model at missing/model.eqx"),
     (["--gamma", "1", "--clip-target"], "--clip-target needs --gamma below 1"),
 ]
 
 
 @pytest.mark.parametrize("args,message", BAD_INPUTS, ids=[" ".join(a) for a, _ in BAD_INPUTS])
-def test_bad_input_gets_one_clear_line(run, tmp_path, args, message):
-    p = run("ppgi_her.py", *args, timeout=120)
-    assert_one_line_error(p, "ppgi_her.py", message, tmp_path)
+def test_bad_input_gets_one_clear_line(cli, tmp_path, args, message):
+    assert_one_line_error(*cli("ppgi_her.py", *args), "ppgi_her.py", message, tmp_path)
+
+
+@pytest.mark.parametrize("args", [["--nu", "abc"], ["--eta", "oldest"], ["--no-such-flag"]], ids=" ".join)
+def test_input_the_parser_refuses_exits_without_a_traceback(cli, tmp_path, args):
+    assert_refused_by_the_parser(*cli("ppgi_her.py", *args), tmp_path)
+
+
+def test_bad_input_in_a_real_process_is_one_line(run, tmp_path):
+    p = run("ppgi_her.py", "--nu", "1.5", timeout=120)
+    assert_one_line_error(p.returncode, p.stderr, "ppgi_her.py", "--nu must be in [0, 1], got 1.5", tmp_path)
 
 
 def test_corrupt_or_foreign_saved_model_is_refused(run, tmp_path):

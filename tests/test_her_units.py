@@ -1,4 +1,5 @@
 """Unit tests of ppgi_her.py's pure pieces: HER sampling, normaliser, GAE, the interpolated policy loss."""
+
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -12,34 +13,32 @@ T, OD, GD, AD = 5, 4, 3, 2
 
 @pytest.fixture(scope="module")
 def compute_reward():
-    H._register_robotics()
     env = gym.make("FetchReach-v4")
     yield env.unwrapped.compute_reward
     env.close()
 
 
 def fill(buf, n_episodes, first_uid=0):
-    """Add episodes whose achieved goals encode (episode uid, state index): ag[e, k] = (uid, k, 0.01 k)."""
+    """Add episodes whose achieved goals encode (episode uid, state index): ag[e, k] = (uid, k, 0.01 k).
+    Returns the buffer with them."""
     uid = first_uid + np.arange(n_episodes, dtype=np.float32)
     k = np.arange(T + 1, dtype=np.float32)
     ag = np.stack(np.broadcast_arrays(uid[:, None], k[None], 0.01 * k[None]), -1)
     obs = np.concatenate([ag, np.zeros((n_episodes, T + 1, OD - GD), np.float32)], -1)
     g = np.full((n_episodes, T, GD), 7.0, np.float32) + uid[:, None, None]
     r = -np.ones((n_episodes, T), np.float32) * (1 + uid[:, None]) * 0.001  # distinct, recognisable rewards
-    buf.add(obs, ag, g, np.zeros((n_episodes, T, AD), np.float32), r)
-    return uid
+    return H.buffer_add(buf, obs, ag, g, np.zeros((n_episodes, T, AD), np.float32), r)
 
 
 @pytest.mark.parametrize("wraps", [False, True])
 def test_her_relabels_with_future_goals_of_the_same_episode(compute_reward, wraps):
-    buf = H.EpisodeBuffer(8, T, OD, GD, AD)
-    fill(buf, 6)
+    buf = fill(H.buffer_init(8, T, OD, GD, AD), 6)
     if wraps:
-        fill(buf, 7, first_uid=100)  # the buffer holds 8: slots now mix the newest episodes of both adds
+        buf = fill(buf, 7, first_uid=100)  # the buffer holds 8: slots now mix the newest episodes of both adds
         assert buf.size == 8 and buf.n_added == 13
     rng = np.random.default_rng(0)
     future_p = 1 - 1 / (1 + 8)
-    ep, t = buf.random_indices(rng, 20000)
+    ep, t = H.sample_indices(buf, rng, 20000)
     tr = H.her_sample(buf, ep, t, rng, future_p, compute_reward)
     slot_uid = buf.ag[ep, 0, 0]
     assert np.array_equal(tr.obs[:, 0], slot_uid) and np.array_equal(tr.next_obs[:, 1], t + 1)
@@ -60,26 +59,22 @@ def test_her_relabels_with_future_goals_of_the_same_episode(compute_reward, wrap
 
 
 def test_her_off_keeps_every_goal(compute_reward):
-    buf = H.EpisodeBuffer(4, T, OD, GD, AD)
-    fill(buf, 4)
+    buf = fill(H.buffer_init(4, T, OD, GD, AD), 4)
     rng = np.random.default_rng(1)
-    ep, t = buf.random_indices(rng, 1000)
+    ep, t = H.sample_indices(buf, rng, 1000)
     tr = H.her_sample(buf, ep, t, rng, 0.0, compute_reward)
     assert np.array_equal(tr.goal, buf.g[ep, t]) and np.array_equal(tr.reward, buf.rewards[ep, t])
 
 
 def test_random_indices_never_touch_unfilled_slots():
-    buf = H.EpisodeBuffer(10, T, OD, GD, AD)
-    fill(buf, 3)
-    ep, t = buf.random_indices(np.random.default_rng(0), 5000)
+    buf = fill(H.buffer_init(10, T, OD, GD, AD), 3)
+    ep, t = H.sample_indices(buf, np.random.default_rng(0), 5000)
     assert set(ep) == {0, 1, 2} and set(t) == set(range(T))
 
 
 def test_recent_indices_are_the_newest_transitions():
-    buf = H.EpisodeBuffer(4, T, OD, GD, AD)
-    fill(buf, 3)
-    fill(buf, 3, first_uid=10)  # wraps: slots 3, 0, 1 now hold uids 10, 11, 12
-    ep, t = buf.recent_indices(7)
+    buf = fill(fill(H.buffer_init(4, T, OD, GD, AD), 3), 3, first_uid=10)  # wraps: slots 3, 0, 1 hold uids 10-12
+    ep, t = H.sample_indices(buf, None, 7, recent=True)
     uid, step = buf.ag[ep, 0, 0], t
     # the newest 7 transitions: uid 12 steps 0..4 and uid 11 steps 3..4
     got = sorted(zip(uid.tolist(), step.tolist()))
@@ -88,27 +83,28 @@ def test_recent_indices_are_the_newest_transitions():
 
 def test_normaliser_matches_numpy_over_all_data_seen():
     rng = np.random.default_rng(0)
-    s = H.stats_init(3)
+    s = H.RunningStats.init(3)
     seen = []
     for n in (1, 7, 100, 3):
         x = rng.normal(5.0, 3.0, (n, 3)) * np.array([1.0, 10.0, 0.001])
         seen.append(x)
-        s = H.stats_update(s, x)
+        s = s.update(x)
     allx = np.concatenate(seen)
     assert s.count == len(allx)
     np.testing.assert_allclose(s.mean, allx.mean(0), rtol=1e-10)
     np.testing.assert_allclose(np.sqrt(s.var), allx.std(0), rtol=1e-10)
-    n = H.norm_params(s, s)
+    _, std = s.params()
     # the std floor (Appendix A.4): the third feature's std ~0.003 is raised to 0.01
-    np.testing.assert_allclose(np.asarray(n.obs_std), np.maximum(allx.std(0), 0.01), rtol=1e-6)
-    assert float(n.obs_std[2]) == pytest.approx(0.01)
+    np.testing.assert_allclose(np.asarray(std), np.maximum(allx.std(0), 0.01), rtol=1e-6)
+    assert float(std[2]) == pytest.approx(0.01)
 
 
 def test_normaliser_clipping():
-    s = H.stats_update(H.stats_init(2), np.array([[1e6, 0.0], [-1e6, 2.0]]))
+    s = H.RunningStats.init(2).update(np.array([[1e6, 0.0], [-1e6, 2.0]]))
     assert s.mean[0] == 0.0 and np.sqrt(s.var[0]) == pytest.approx(200.0)  # raw values clipped to +-200
-    x = H.normalize(jnp.array([[1e9, 3.0], [-1e9, -1e9]]), jnp.array([0.0, 1.0]), jnp.array([1.0, 0.1]))
-    assert np.array_equal(np.asarray(x), [[5.0, 5.0], [-5.0, -5.0]])  # normalised values clipped to +-5
+    norm = ((jnp.array([0.0, 1.0]), jnp.array([1.0, 0.1])), (jnp.zeros(1), jnp.ones(1)))
+    x = H.net_input(norm, jnp.array([[1e9, 3.0], [-1e9, -1e9]]), jnp.array([[1e9], [0.5]]))
+    assert np.array_equal(np.asarray(x), [[5.0, 5.0, 5.0], [-5.0, -5.0, 0.5]])  # normalised values clipped to +-5
 
 
 def gae_reference(r, v, nv, term, done, gamma, lam):
@@ -145,10 +141,10 @@ def test_advantages_bootstrap_with_final_observation_value():
     """A Fetch episode is truncated at T: its last delta uses V(s_T), not V(s_{T-1})."""
     key = jax.random.PRNGKey(0)
     _, _, value = H.build_models(OD, GD, AD, 0.4, key)
-    norm = H.norm_params(H.stats_init(OD), H.stats_init(GD))
+    norm = (H.RunningStats.init(OD).params(), H.RunningStats.init(GD).params())
     obs = np.asarray(jax.random.normal(key, (2, T + 1, OD)))
     goal, rew = np.ones((2, GD), np.float32), -np.ones((2, T), np.float32)
-    _, ret, v = H.advantages(value, norm, obs, goal, rew, 0.9, 0.95)
+    _, ret = H.advantages(value, norm, obs, goal, rew, 0.9, 0.95)
     v_final = value(H.net_input(norm, jnp.asarray(obs[:, T]), jnp.asarray(goal)))
     np.testing.assert_allclose(np.asarray(ret[-1]), -1 + 0.9 * np.asarray(v_final), rtol=1e-5)
 
@@ -160,14 +156,16 @@ def setup_loss(seed=0):
     critic2 = H.Critic(OD + GD, AD, kc2)
     x = jax.random.normal(kx, (64, OD + GD))
     a = actor(x) + 0.3 * jax.random.normal(kc, (64, AD))
-    logp_old = H.log_prob(actor, x, a) + 0.05 * jax.random.normal(kx, (64,))  # a ratio away from 1
+    logp_old = actor.log_prob(x, a) + 0.05 * jax.random.normal(kx, (64,))  # a ratio away from 1
     adv = jax.random.normal(kc2, (64,))
     xq = jax.random.normal(kc, (32, OD + GD))
     return actor, critic, critic2, x, a, logp_old, adv, xq
 
 
 def grad_at(actor, critic, x, a, logp_old, adv, xq, nu, b=None):
-    g = H.eqx.filter_grad(lambda m: H.policy_loss(m, critic, x, a, logp_old, adv, xq, nu, nu if b is None else b, 0.2)[0])
+    g = H.eqx.filter_grad(
+        lambda m: H.policy_loss(m, critic, x, a, logp_old, adv, xq, nu, nu if b is None else b, 0.2)[0]
+    )
     return g(actor)
 
 
@@ -178,7 +176,10 @@ def flat(tree):
 @pytest.mark.parametrize("nu", [0.0, 0.3, 1.0])
 def test_policy_gradient_interpolates(nu):
     actor, critic, _, x, a, lp, adv, xq = setup_loss()
-    g_ppo, g_q = flat(grad_at(actor, critic, x, a, lp, adv, xq, 0.0)), flat(grad_at(actor, critic, x, a, lp, adv, xq, 1.0))
+    g_ppo, g_q = (
+        flat(grad_at(actor, critic, x, a, lp, adv, xq, 0.0)),
+        flat(grad_at(actor, critic, x, a, lp, adv, xq, 1.0)),
+    )
     g = flat(grad_at(actor, critic, x, a, lp, adv, xq, nu))
     np.testing.assert_allclose(np.asarray(g), np.asarray((1 - nu) * g_ppo + nu * g_q), rtol=1e-4, atol=1e-6)
     assert float(jnp.abs(g_ppo).max()) > 1e-4 and float(jnp.abs(g_q).max()) > 1e-4
@@ -194,7 +195,10 @@ def test_nu_zero_is_ppo_and_ignores_the_critic():
         logp = (-0.5 * ((a - mu) / jnp.exp(ls)) ** 2 - ls - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
         r = jnp.exp(logp - lp)
         return -jnp.mean(jnp.minimum(r * adv, jnp.clip(r, 0.8, 1.2) * adv))
-    np.testing.assert_allclose(np.asarray(flat(g1)), np.asarray(flat(H.eqx.filter_grad(ppo_clip)(actor))), rtol=1e-4, atol=1e-7)
+
+    np.testing.assert_allclose(
+        np.asarray(flat(g1)), np.asarray(flat(H.eqx.filter_grad(ppo_clip)(actor))), rtol=1e-4, atol=1e-7
+    )
 
 
 def test_q_term_does_not_move_log_std():
@@ -207,13 +211,14 @@ def test_q_term_does_not_move_log_std():
 def run_policy_phase(seed, iters, lr, nu):
     """One policy phase on random data; returns (actor, critic, norm, q_obs, q_goal, x, a, new actor, stats)."""
     actor, critic, _, x, a, lp, adv, xq = setup_loss(seed)
-    norm = H.norm_params(H.stats_init(OD), H.stats_init(GD))
+    norm = (H.RunningStats.init(OD).params(), H.RunningStats.init(GD).params())
     obs, goal = np.asarray(x[:, :OD]), np.asarray(x[:, OD:])
     data = H.OnPolicyBatch(obs, goal, np.asarray(a), np.asarray(adv))
     q_obs, q_goal = np.repeat(obs[None, :32], iters, 0), np.repeat(goal[None, :32], iters, 0)
-    opt = H.optax.adam(lr)
-    new_actor, _, stats = H.policy_phase(actor, opt.init(H.eqx.filter(actor, H.eqx.is_array)), critic, norm, data,
-                                         q_obs, q_goal, jnp.float32(nu), jnp.float32(nu), 0.2, 0.01, opt)
+    args, opt_state = H.Args(policy_lr=lr), H.optax.adam(lr).init(H.eqx.filter(actor, H.eqx.is_array))
+    new_actor, _, stats = H.policy_phase(
+        actor, opt_state, critic, norm, data, q_obs, q_goal, jnp.float32(nu), jnp.float32(nu), args
+    )
     return actor, critic, norm, q_obs, q_goal, x, a, new_actor, stats
 
 
@@ -244,8 +249,7 @@ def test_nu_schedule_follows_section_6_3_5():
 
 
 def test_sample_batches_shapes_and_eta(compute_reward):
-    buf = H.EpisodeBuffer(8, T, OD, GD, AD)
-    fill(buf, 8)
+    buf = fill(H.buffer_init(8, T, OD, GD, AD), 8)
     rng = np.random.default_rng(0)
     b = H.sample_batches(buf, rng, 6, 4, 0.5, compute_reward)
     assert b.obs.shape == (6, 4, OD) and b.goal.shape == (6, 4, GD) and b.reward.shape == (6, 4)

@@ -1,4 +1,5 @@
 """End-to-end runs of ppgi.py and ppgi_cv.py on the seven MuJoCo tasks of the thesis, as a user runs them."""
+
 import csv
 import glob
 import json
@@ -6,13 +7,37 @@ import os
 import re
 
 import pytest
+from conftest import NO_CACHE, assert_one_line_error, assert_refused_by_the_parser, assert_runs_copied_alone
 
-from conftest import assert_one_line_error, assert_runs_copied_alone
-
-TASKS = ["HalfCheetah-v5", "Ant-v5", "Hopper-v5", "Walker2d-v5", "Reacher-v5", "InvertedPendulum-v5",
-         "InvertedDoublePendulum-v5"]
-TINY = ["--total-timesteps", "600", "--steps-per-epoch", "200", "--num-envs", "2", "--critic-iters", "20",
-        "--pi-iters", "3", "--v-iters", "3", "--policy-batch-size", "64", "--n-eval-episodes", "1", "--eval-every", "2"]
+TASKS = [
+    "HalfCheetah-v5",
+    "Ant-v5",
+    "Hopper-v5",
+    "Walker2d-v5",
+    "Reacher-v5",
+    "InvertedPendulum-v5",
+    "InvertedDoublePendulum-v5",
+]
+TINY = [
+    "--total-timesteps",
+    "600",
+    "--steps-per-epoch",
+    "200",
+    "--num-envs",
+    "2",
+    "--critic-iters",
+    "20",
+    "--pi-iters",
+    "3",
+    "--v-iters",
+    "3",
+    "--policy-batch-size",
+    "64",
+    "--n-eval-episodes",
+    "1",
+    "--eval-every",
+    "2",
+]
 
 
 def only_run_dir(cwd):
@@ -49,8 +74,21 @@ def test_old_env_ids_run_as_v5(run, tmp_path):
 
 @pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py"])
 def test_no_kernel_retraces_after_the_first_epoch(run, tmp_path, script):
-    p = run(script, "--env-id", "Hopper-v5", *TINY, "--nu-end", "0.8", "--nu-hold-epochs", "1", "--nu-step-every", "1",
-            "--eta", "recent", env={"JAX_LOG_COMPILES": "1"})
+    p = run(
+        script,
+        "--env-id",
+        "Hopper-v5",
+        *TINY,
+        "--nu-end",
+        "0.8",
+        "--nu-hold-epochs",
+        "1",
+        "--nu-step-every",
+        "1",
+        "--eta",
+        "recent",
+        env={"JAX_LOG_COMPILES": "1", **NO_CACHE},
+    )
     assert p.returncode == 0, p.stderr
     rows = list(csv.DictReader(open(os.path.join(only_run_dir(tmp_path), "progress.csv"))))
     assert [float(r["charts/nu"]) for r in rows] == pytest.approx([0.2, 0.4, 0.6])
@@ -73,28 +111,37 @@ BAD_INPUTS = [
     (["--env-id", "NoSuchEnv-v0"], "unknown env id 'NoSuchEnv-v0'"),
     (["--env-id", "CartPole-v1"], "needs a flat Box observation and a Box action space"),
     (["--total-timesteps", "-5"], "--total-timesteps must be positive"),
-    (["--total-timesteps", "3999"], "the minimum is steps-per-epoch = 4000"),
+    (["--total-timesteps", "3999"], "--total-timesteps 3999 is below one epoch (4000 steps)"),
     (["--steps-per-epoch", "0"], "--steps-per-epoch must be positive"),
     (["--batch-size", "0"], "--batch-size must be positive"),
     (["--policy-batch-size", "0"], "--policy-batch-size must be positive"),
     (["--num-envs", "3"], "must be a multiple of --num-envs"),
     (["--buffer-size", "10"], "must hold one epoch"),
     (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
-    (["--eta", "old"], "--eta"),
     (["--eval-model", "nope.eqx"], "no saved model at nope.eqx"),
 ]
 
 
 @pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py"])
 @pytest.mark.parametrize("args,message", BAD_INPUTS, ids=[" ".join(a) for a, _ in BAD_INPUTS])
-def test_bad_input_gets_one_clear_line(run, tmp_path, script, args, message):
-    p = run(script, *args, timeout=120)
-    assert_one_line_error(p, script, message, tmp_path)
+def test_bad_input_gets_one_clear_line(cli, tmp_path, script, args, message):
+    assert_one_line_error(*cli(script, *args), script, message, tmp_path)
 
 
-def test_cv_samples_must_be_positive(run, tmp_path):
-    p = run("ppgi_cv.py", "--cv-samples", "0")
-    assert p.returncode != 0 and p.stderr.strip() == "ppgi_cv.py: error: --cv-samples must be positive, got 0"
+@pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py"])
+def test_input_the_parser_refuses_exits_without_a_traceback(cli, tmp_path, script):
+    assert_refused_by_the_parser(*cli(script, "--eta", "old"), tmp_path)
+
+
+@pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py"])
+def test_bad_input_in_a_real_process_is_one_line(run, tmp_path, script):
+    p = run(script, "--env-id", "FetchPush-v2", timeout=120)
+    assert_one_line_error(p.returncode, p.stderr, script, "use ppgi_her.py", tmp_path)
+
+
+def test_cv_samples_must_be_positive(cli, tmp_path):
+    code, err = cli("ppgi_cv.py", "--cv-samples", "0")
+    assert code == 2 and err.strip() == "ppgi_cv.py: error: --cv-samples must be positive, got 0"
 
 
 def test_model_of_another_script_is_refused(run, tmp_path):

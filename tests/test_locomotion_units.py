@@ -1,5 +1,6 @@
 """Unit tests of ppgi.py and ppgi_cv.py: the interpolated gradient, the control variate, eta sampling,
 terminal handling in the Q target, GAE and the rollout."""
+
 import equinox as eqx
 import gymnasium as gym
 import jax
@@ -21,10 +22,10 @@ def flat(tree):
 
 def setup(module, seed=0, n=64):
     ka, kx, kn, kq = jax.random.split(jax.random.PRNGKey(seed), 4)
-    actor, critic, _ = module.build_models(OD, AD, -0.5, ka)
+    actor, critic, _ = module.build_models(OD, AD, np.exp(-0.5), ka)
     x = jax.random.normal(kx, (n, OD))
     a = actor(x) + 0.6 * jax.random.normal(kn, (n, AD))
-    logp_old = module.log_prob(actor, x, a) + 0.05 * jax.random.normal(kq, (n,))  # ratios away from 1
+    logp_old = actor.log_prob(x, a) + 0.05 * jax.random.normal(kq, (n,))  # ratios away from 1
     return actor, critic, x, a, logp_old, jax.random.normal(kq, (n,)), jax.random.normal(kn, (32, OD))
 
 
@@ -51,12 +52,16 @@ def test_nu_zero_gradient_is_plain_ppo_clip(module):
         logp = (-0.5 * ((a - mu) / jnp.exp(ls)) ** 2 - ls - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
         r = jnp.exp(logp - lp)
         return -jnp.mean(jnp.minimum(r * adv, jnp.clip(r, 0.8, 1.2) * adv))
+
     expect = flat(eqx.filter_grad(ppo_clip)(actor))
-    np.testing.assert_allclose(np.asarray(grad(module, actor, critic, x, a, lp, adv, xq, 0.0, 0.0)),
-                               np.asarray(expect), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(
+        np.asarray(grad(module, actor, critic, x, a, lp, adv, xq, 0.0, 0.0)), np.asarray(expect), rtol=1e-4, atol=1e-7
+    )
     other = module.Critic(OD, AD, jax.random.PRNGKey(9))
-    np.testing.assert_array_equal(np.asarray(grad(module, actor, other, x, a, lp, adv, xq, 0.0, 0.0)),
-                                  np.asarray(grad(module, actor, critic, x, a, lp, adv, xq, 0.0, 0.0)))
+    np.testing.assert_array_equal(
+        np.asarray(grad(module, actor, other, x, a, lp, adv, xq, 0.0, 0.0)),
+        np.asarray(grad(module, actor, critic, x, a, lp, adv, xq, 0.0, 0.0)),
+    )
 
 
 @pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
@@ -100,8 +105,9 @@ def test_qbar_approaches_the_gaussian_expectation_for_a_quadratic_critic():
     critic = QuadraticCritic(jnp.array([0.3, -0.2]))
     sigma2 = jnp.exp(2 * actor.log_std)
     exact = -jnp.sum((actor(x) - critic.c) ** 2 + sigma2, -1) + x.sum(-1)  # E[-(mu + e s - c)^2]
-    errors = [float(jnp.abs(ppgi_cv.q_bar(critic, actor, x, jax.random.PRNGKey(0), n) - exact).mean())
-              for n in (1, 64, 4096)]
+    errors = [
+        float(jnp.abs(ppgi_cv.q_bar(critic, actor, x, jax.random.PRNGKey(0), n) - exact).mean()) for n in (1, 64, 4096)
+    ]
     assert errors[0] > errors[1] > errors[2] and errors[2] < 0.03 * float(sigma2.sum()), errors
 
 
@@ -119,8 +125,12 @@ def test_cv_with_a_zero_critic_gives_ppgis_gradient():
 def test_control_variate_is_q_minus_qbar_and_has_no_gradient():
     actor, critic, x, a, *_ = setup(ppgi_cv, 4)
     a_w = ppgi_cv.control_variate(critic, actor, x, a, jax.random.PRNGKey(1), 2)
-    np.testing.assert_allclose(np.asarray(a_w), np.asarray(critic(x, a) - ppgi_cv.q_bar(critic, actor, x, jax.random.PRNGKey(1), 2)),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(a_w),
+        np.asarray(critic(x, a) - ppgi_cv.q_bar(critic, actor, x, jax.random.PRNGKey(1), 2)),
+        rtol=1e-5,
+        atol=1e-5,
+    )
     g = eqx.filter_grad(lambda m: ppgi_cv.control_variate(critic, m, x, a, jax.random.PRNGKey(1), 2).sum())(actor)
     assert float(jnp.abs(flat(g)).max()) == 0.0
 
@@ -131,8 +141,12 @@ def filled_buffer(module, capacity, n):
     for start in range(0, n, 7):  # several adds, wrapping when n > capacity
         k = min(7, n - start)
         ids = jnp.arange(start, start + k, dtype=jnp.float32)
-        buf = module.buffer_add(buf, module.Transition(jnp.repeat(ids[:, None], OD, 1), jnp.zeros((k, AD)), ids,
-                                                       jnp.zeros((k, OD)), jnp.zeros(k)))
+        buf = module.buffer_add(
+            buf,
+            module.Transition(
+                jnp.repeat(ids[:, None], OD, 1), jnp.zeros((k, AD)), ids, jnp.zeros((k, OD)), jnp.zeros(k)
+            ),
+        )
     return buf
 
 
@@ -157,11 +171,14 @@ def test_eta_random_draws_from_the_whole_filled_buffer_only(module):
 @pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
 def test_q_target_bootstraps_through_truncation_but_not_termination(module):
     actor, critic, x, *_ = setup(module, 5, n=4)
-    b = module.Transition(x, jnp.zeros((4, AD)), jnp.array([1.0, 2.0, 3.0, 4.0]), x[::-1], jnp.array([1.0, 0.0, 1.0, 0.0]))
+    b = module.Transition(
+        x, jnp.zeros((4, AD)), jnp.array([1.0, 2.0, 3.0, 4.0]), x[::-1], jnp.array([1.0, 0.0, 1.0, 0.0])
+    )
     y = module.q_target(critic, actor, b, 0.9)
     boot = critic(x[::-1], actor(x[::-1]))
-    np.testing.assert_allclose(np.asarray(y), [1.0, 2.0 + 0.9 * float(boot[1]), 3.0, 4.0 + 0.9 * float(boot[3])],
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(y), [1.0, 2.0 + 0.9 * float(boot[1]), 3.0, 4.0 + 0.9 * float(boot[3])], rtol=1e-5
+    )
 
 
 def gae_reference(r, v, nv, term, done, gamma, lam):
@@ -192,7 +209,7 @@ def test_gae_matches_reference(module):
 
 def test_advantages_cut_the_epoch_as_a_truncation():
     """The epoch's last step is not an episode end, yet GAE must bootstrap there with V(s'), not with 0."""
-    _, _, value = ppgi.build_models(OD, AD, -0.5, jax.random.PRNGKey(0))
+    _, _, value = ppgi.build_models(OD, AD, np.exp(-0.5), jax.random.PRNGKey(0))
     S, N = 6, 2
     rng = np.random.default_rng(1)
     f = lambda *s: rng.normal(size=(S, N, *s)).astype(np.float32)
@@ -209,13 +226,14 @@ def test_advantages_cut_the_epoch_as_a_truncation():
 
 def test_collect_never_stores_a_transition_across_a_reset():
     # in-process envs: this test process already runs JAX, which must not be forked
-    envs = gym.vector.SyncVectorEnv([ppgi.make_env("InvertedPendulum-v5")] * 2,
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs = gym.vector.SyncVectorEnv(
+        [ppgi.make_env("InvertedPendulum-v5")] * 2, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
     obs = envs.reset(seed=0)[0].astype(np.float32)
-    actor, *_ = ppgi.build_models(4, 1, 0.5, jax.random.PRNGKey(0))  # a wide policy: episodes end within steps
-    finished = []
-    d, _ = ppgi.collect(envs, ppgi.make_policy(actor, np.random.default_rng(0)), obs, 200, np.zeros(2),
-                        np.zeros(2, np.int64), finished)
+    actor, *_ = ppgi.build_models(4, 1, np.exp(0.5), jax.random.PRNGKey(0))  # wide: episodes end within steps
+    d, _, finished = ppgi.collect(
+        envs, ppgi.make_policy(actor, np.random.default_rng(0)), obs, 200, np.zeros(2), np.zeros(2, np.int64)
+    )
     envs.close()
     done = d.done.astype(bool)
     assert done.sum() >= 4 and len(finished) == done.sum()
@@ -251,9 +269,11 @@ def test_host_policy_mean_equals_the_network(module):
 def test_her_host_policy_normalises_like_the_kernels():
     rng = np.random.default_rng(1)
     actor = ppgi_her.Actor(OD + 3, AD, 0.4, jax.random.PRNGKey(0))
-    s_o = ppgi_her.stats_update(ppgi_her.stats_init(OD), rng.normal(2, 3, (50, OD)))
-    s_g = ppgi_her.stats_update(ppgi_her.stats_init(3), rng.normal(-1, 0.001, (50, 3)))
-    norm = ppgi_her.norm_params(s_o, s_g)
+    s_o = ppgi_her.RunningStats.init(OD).update(rng.normal(2, 3, (50, OD)))
+    s_g = ppgi_her.RunningStats.init(3).update(rng.normal(-1, 0.001, (50, 3)))
+    norm = (s_o.params(), s_g.params())
     obs, goal = rng.normal(0, 50, (4, OD)).astype(np.float32), rng.normal(0, 1, (4, 3)).astype(np.float32)
     policy = ppgi_her.make_policy(actor, norm, None, None, deterministic=True)
-    np.testing.assert_allclose(policy(obs, goal), np.asarray(actor(ppgi_her.net_input(norm, obs, goal))), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        policy(obs, goal), np.asarray(actor(ppgi_her.net_input(norm, obs, goal))), rtol=1e-5, atol=1e-5
+    )

@@ -1,21 +1,21 @@
-"""Issue 6: runs that can be repeated, resumed and trusted. Checkpoints resume bit for bit after SIGINT,
-SIGTERM or SIGKILL; NaN/inf stops a run and keeps the last good checkpoint; a saved model acts and evaluates
+"""Runs that can be repeated, resumed and trusted. Checkpoints resume bit for bit after SIGINT, SIGTERM or
+SIGKILL; NaN/inf stops a run and keeps the last good checkpoint; a saved model acts and evaluates
 the same in a fresh process; videos, W&B and the buffer's size; and the table of bad input around runs."""
+
 import csv
 import glob
 import hashlib
 import importlib.util
 import json
 import os
+import pickle
 import shutil
 import signal
 import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
-
 from conftest import ROOT, TINY, run_script
 
 SCRIPTS = ["ppgi_her.py", "ppgi.py", "ppgi_cv.py"]
@@ -29,8 +29,10 @@ TIME_COLUMNS = ("wall_time", "charts/SPS")
 
 def rows(run_dir):
     with open(os.path.join(run_dir, "progress.csv"), newline="") as f:
-        return [{k: v for k, v in r.items() if k not in TIME_COLUMNS and not k.startswith("time/")}
-                for r in csv.DictReader(f)]
+        return [
+            {k: v for k, v in r.items() if k not in TIME_COLUMNS and not k.startswith("time/")}
+            for r in csv.DictReader(f)
+        ]
 
 
 def only_run(cwd):
@@ -40,8 +42,14 @@ def only_run(cwd):
 
 def start(script, args, cwd):
     """The script in its own process group, as a terminal would run it (Ctrl-C reaches the group)."""
-    return subprocess.Popen([sys.executable, os.path.join(ROOT, script), *args], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    return subprocess.Popen(
+        [sys.executable, os.path.join(ROOT, script), *args],
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
 
 
 def wait_for_rows(cwd, n, proc, timeout=300):
@@ -63,8 +71,9 @@ def uninterrupted(script, tmp_path, extra=()):
     return rows(only_run(cwd))
 
 
-@pytest.mark.parametrize("script,sig", [("ppgi_her.py", signal.SIGINT), ("ppgi.py", signal.SIGTERM),
-                                        ("ppgi_cv.py", signal.SIGINT)])
+@pytest.mark.parametrize(
+    "script,sig", [("ppgi_her.py", signal.SIGINT), ("ppgi.py", signal.SIGTERM), ("ppgi_cv.py", signal.SIGINT)]
+)
 def test_interrupt_writes_a_checkpoint_and_resume_continues_the_curve_bit_for_bit(tmp_path, script, sig):
     expected = uninterrupted(script, tmp_path, ["--checkpoint-every", "0"])
     cwd = tmp_path / "cut"
@@ -76,8 +85,9 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues_the_curve_bit_for_bi
     run_dir = only_run(cwd)
     assert proc.returncode == 128 + sig, err
     last = err.strip().splitlines()[-1]
-    assert last.startswith(f"{script}: {signal.Signals(sig).name} at step ") and \
-        last.endswith(f"resume with: python {script} --resume {os.path.relpath(run_dir, cwd)}"), err
+    assert last.startswith(f"{script}: {signal.Signals(sig).name} at step ") and last.endswith(
+        f"resume with: python {script} --resume {os.path.relpath(run_dir, cwd)}"
+    ), err
     assert os.path.isfile(os.path.join(run_dir, "checkpoint.ckpt"))
     assert 2 <= len(rows(run_dir)) < len(expected)
 
@@ -119,32 +129,57 @@ def test_periodic_checkpoints_keep_models_that_evaluate_and_a_finished_run_does_
     p = run(script, "--eval-model", os.path.join(run_dir, "models", models[0]), "--n-eval-episodes", "1")
     assert p.returncode == 0, p.stderr
     p = run(script, "--resume", os.path.relpath(run_dir, tmp_path))
-    assert p.returncode == 2 and p.stderr.strip() == \
-        f"{script}: error: {os.path.relpath(run_dir, tmp_path)} has finished ({steps[-1]} steps); nothing to resume"
+    assert (
+        p.returncode == 2
+        and p.stderr.strip()
+        == f"{script}: error: {os.path.relpath(run_dir, tmp_path)} has finished ({steps[-1]} steps); nothing to resume"
+    )
 
 
 def test_nan_in_an_observation_stops_the_run_naming_it_and_keeps_the_last_good_checkpoint(run, tmp_path):
-    args = ["--env-id", "nan_env:NaNHopper-v0", "--total-timesteps", "4000", "--steps-per-epoch", "400",
-            "--num-envs", "2", "--critic-iters", "20", "--pi-iters", "3", "--v-iters", "3",
-            "--policy-batch-size", "64", "--n-eval-episodes", "1", "--checkpoint-every", "1"]
+    args = [
+        "--env-id",
+        "nan_env:NaNHopper-v0",
+        "--total-timesteps",
+        "4000",
+        "--steps-per-epoch",
+        "400",
+        "--num-envs",
+        "2",
+        "--critic-iters",
+        "20",
+        "--pi-iters",
+        "3",
+        "--v-iters",
+        "3",
+        "--policy-batch-size",
+        "64",
+        "--n-eval-episodes",
+        "1",
+        "--checkpoint-every",
+        "1",
+    ]
     p = run("ppgi.py", *args, env={"PYTHONPATH": os.path.join(ROOT, "tests")})
     run_dir = os.path.relpath(only_run(tmp_path), tmp_path)
     assert p.returncode == 1
     assert p.stderr.strip().splitlines()[-1] == (
         "ppgi.py: error: NaN or inf in the observations at step 800 (epoch 1); stopped, nothing saved from this "
-        f"epoch; the last good checkpoint is {run_dir}/checkpoint.ckpt (step 400)")
+        f"epoch; the last good checkpoint is {run_dir}/checkpoint.ckpt (step 400)"
+    )
     assert [r["global_step"] for r in rows(tmp_path / run_dir)] == ["400"]  # the bad epoch is not logged
-    assert json.loads(open(tmp_path / run_dir / "checkpoint.ckpt", "rb").readline())["global_step"] == 400
+    assert pickle.load(open(tmp_path / run_dir / "checkpoint.ckpt", "rb"))["global_step"] == 400
 
 
-@pytest.mark.parametrize("script,what", [("ppgi_her.py", "critic loss"), ("ppgi.py", "critic loss"),
-                                         ("ppgi_cv.py", "critic loss")])
+@pytest.mark.parametrize(
+    "script,what", [("ppgi_her.py", "losses/qf_loss"), ("ppgi.py", "losses/qf_loss"), ("ppgi_cv.py", "losses/qf_loss")]
+)
 def test_a_diverging_critic_stops_the_run_with_one_line(run, tmp_path, script, what):
     p = run(script, *TINY[script], "--critic-lr", "1e30")  # Adam moves every weight by ~1e30: inf at once
     assert p.returncode == 1
     last = p.stderr.strip().splitlines()[-1]
-    assert last.startswith(f"{script}: error: NaN or inf in the {what} at step ") and \
-        last.endswith("no checkpoint was written"), p.stderr
+    assert last.startswith(f"{script}: error: NaN or inf in the {what} at step ") and last.endswith(
+        "no checkpoint was written"
+    ), p.stderr
     assert not os.path.exists(os.path.join(only_run(tmp_path), "checkpoint.ckpt"))
 
 
@@ -158,15 +193,14 @@ def test_a_saved_model_acts_and_evaluates_the_same_in_a_fresh_process(run, tmp_p
     assert p.returncode == 0, p.stderr
     out = p.stdout.strip()
     key = "success_rate" if script == "ppgi_her.py" else "episodic_return"
-    fmt = ".3f" if key == "success_rate" else ".2f"
-    assert f" {key}={saved[key]:{fmt}} " in out.split("(at save time")[0] and "(at save time" in out, out
+    assert f" {key}={saved[key]:.3f} " in out.split("(at save time")[0] and "(at save time" in out, out
 
     # The same actions for the same observations: in this process, and in a fresh one that loads the file.
     code = f"""
 import sys, json, numpy as np, jax, equinox as eqx
 sys.path.insert(0, {ROOT!r})
 import {script[:-3]} as m
-cfg = json.load(open({os.path.join(run_dir, 'config.json')!r}))
+cfg = json.load(open({os.path.join(run_dir, "config.json")!r}))
 """
     if script == "ppgi_her.py":
         code += """
@@ -174,16 +208,18 @@ env = m.make_env(cfg["env_id"])()
 o, _ = env.reset(seed=0)
 od, gd, ad = len(o["observation"]), len(o["desired_goal"]), env.action_space.shape[0]
 actor, critic, _ = m.build_models(od, gd, ad, cfg["policy_std"], jax.random.PRNGKey(0))
-actor, critic, s1, s2 = eqx.tree_deserialise_leaves(sys.argv[1], (actor, critic, m.stats_init(od), m.stats_init(gd)))
-x = np.random.default_rng(0).normal(size=(16, od)).astype(np.float32); g = np.random.default_rng(1).normal(size=(16, gd)).astype(np.float32)
-pol = m.make_policy(actor, m.norm_params(s1, s2), None, None, deterministic=True)
+like = (actor, critic, m.RunningStats.init(od), m.RunningStats.init(gd))
+actor, critic, s1, s2 = eqx.tree_deserialise_leaves(sys.argv[1], like)
+x = np.random.default_rng(0).normal(size=(16, od)).astype(np.float32)
+g = np.random.default_rng(1).normal(size=(16, gd)).astype(np.float32)
+pol = m.make_policy(actor, (s1.params(), s2.params()), None, None, deterministic=True)
 print(pol(x, g).tobytes().hex())
 """
     else:
         code += """
 env = m.make_env(cfg["env_id"])()
 od, ad = env.observation_space.shape[0], env.action_space.shape[0]
-actor, critic, _ = m.build_models(od, ad, 0.0, jax.random.PRNGKey(0))
+actor, critic, _ = m.build_models(od, ad, 1.0, jax.random.PRNGKey(0))
 actor, critic = eqx.tree_deserialise_leaves(sys.argv[1], (actor, critic))
 x = np.random.default_rng(0).normal(size=(16, od)).astype(np.float32)
 print(m.make_policy(actor, None, deterministic=True)(x).tobytes().hex())
@@ -204,6 +240,7 @@ def test_capture_video_writes_an_mp4_per_evaluation_headless(run, tmp_path, scri
     assert len(videos) == len(evals) >= 1
     assert all(os.path.getsize(v) > 1000 for v in videos)
     import imageio  # noqa: PLC0415
+
     frame = imageio.v2.get_reader(videos[0]).get_data(0)
     assert frame.ndim == 3 and frame.std() > 1  # a picture, not a blank
 
@@ -218,7 +255,8 @@ def test_track_logs_to_weights_and_biases(run, tmp_path, script):
         "def init(**kw):\n"
         "    json.dump(kw, open(os.environ['WANDB_RECORD'], 'w'))\n"
         "def finish():\n"
-        "    open(os.environ['WANDB_RECORD'] + '.finished', 'w').close()\n")
+        "    open(os.environ['WANDB_RECORD'] + '.finished', 'w').close()\n"
+    )
     record = tmp_path / "wandb.json"
     p = run(script, *TINY[script], "--track", env={"PYTHONPATH": str(fake), "WANDB_RECORD": str(record)})
     assert p.returncode == 0, p.stderr
@@ -233,8 +271,10 @@ def test_the_replay_buffer_size_is_reported_at_start(run, tmp_path, script):
     assert p.returncode == 0, p.stderr
     line = next(ln for ln in p.stderr.splitlines() if ln.startswith("replay buffer: "))
     if script == "ppgi_her.py":  # FetchPush: 100 episodes of 50 steps; obs 25, goal 3, action 4
-        assert line == f"replay buffer: {100 * (51 * 25 + 51 * 3 + 50 * 3 + 50 * 4 + 50) * 4 / 2**20:.1f} MiB " \
-                       "for 100 episodes (5000 transitions)"
+        assert (
+            line == f"replay buffer: {100 * (51 * 25 + 51 * 3 + 50 * 3 + 50 * 4 + 50) * 4 / 2**20:.1f} MiB "
+            "for 100 episodes (5000 transitions)"
+        )
     else:  # Hopper: obs 11, action 3: obs, action, reward, next obs, terminated
         assert line == f"replay buffer: {5000 * (11 + 3 + 1 + 11 + 1) * 4 / 2**20:.1f} MiB for 5000 transitions"
 
@@ -242,8 +282,11 @@ def test_the_replay_buffer_size_is_reported_at_start(run, tmp_path, script):
 # ---------------------------------------------------------------- bad input around runs and checkpoints
 def folder_digest(path):
     """Every file under `path` and its bytes: what an error must leave untouched."""
-    return {os.path.relpath(f, path): hashlib.sha256(open(f, "rb").read()).hexdigest()
-            for f in glob.glob(os.path.join(path, "**"), recursive=True) if os.path.isfile(f)}
+    return {
+        os.path.relpath(f, path): hashlib.sha256(open(f, "rb").read()).hexdigest()
+        for f in glob.glob(os.path.join(path, "**"), recursive=True)
+        if os.path.isfile(f)
+    }
 
 
 def interrupted_run(script, cwd):
@@ -281,7 +324,7 @@ RESUME_CASES = [
 
 @pytest.mark.parametrize("script", SCRIPTS)
 @pytest.mark.parametrize("what,case,message", RESUME_CASES, ids=[c[1] for c in RESUME_CASES])
-def test_bad_resume_gets_one_line_and_loses_nothing(stopped, tmp_path, script, what, case, message):
+def test_bad_resume_gets_one_line_and_loses_nothing(stopped, cli, tmp_path, script, what, case, message):
     src = stopped[script]
     work = tmp_path / "runs" / os.path.basename(src)
     shutil.copytree(src, work)
@@ -311,10 +354,10 @@ def test_bad_resume_gets_one_line_and_loses_nothing(stopped, tmp_path, script, w
         cfg["seed"] = 7
         json.dump(cfg, open(work / "config.json", "w"))
     before, before_src = folder_digest(tmp_path / "runs"), folder_digest(src)
-    p = run_script(script, args, tmp_path)
-    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
-    assert p.returncode == 2, p.stderr
-    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") and message in lines[0], p.stderr
+    code, err = cli(script, *args)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2, err
+    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") and message in lines[0], err
     assert folder_digest(tmp_path / "runs") == before and folder_digest(src) == before_src
 
 
@@ -328,14 +371,17 @@ def test_an_unwritable_run_folder_is_one_line_and_nothing_is_lost(tmp_path, scri
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-@pytest.mark.parametrize("args,message", [
-    (["--checkpoint-every", "-1"], "--checkpoint-every must be >= 0, got -1"),
-    (["--track"], "--track needs Weights & Biases: pip install wandb"),
-])
-def test_bad_reliability_flags_get_one_line(run, tmp_path, script, args, message):
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--checkpoint-every", "-1"], "--checkpoint-every must be >= 0, got -1"),
+        (["--track"], "--track needs Weights & Biases: pip install wandb"),
+    ],
+)
+def test_bad_reliability_flags_get_one_line(cli, tmp_path, script, args, message):
     if "--track" in args and importlib.util.find_spec("wandb"):
         pytest.skip("wandb is installed here")
-    p = run(script, *TINY[script], *args)
-    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
-    assert p.returncode == 2 and lines == [f"{script}: error: {message}"], p.stderr
+    code, err = cli(script, *TINY[script], *args)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2 and lines == [f"{script}: error: {message}"], err
     assert not os.path.exists(tmp_path / "runs")

@@ -1,5 +1,6 @@
 """benchmarks/sweep.py: a toy sweep through submitit's local executor runs, is skipped when done, reruns a
 run whose progress.csv was cut short, and turns bad input into one line and exit code 2."""
+
 import csv
 import glob
 import os
@@ -45,9 +46,12 @@ def test_sweep_runs_skips_and_reruns(tmp_path):
 
 
 def test_sweep_bad_input_one_line(tmp_path):
-    for args, message in ((["nope"], "unknown experiment 'nope'"), (["smoke", "--budget", "huge"], "--budget"),
-                          (["smoke", "--parallel", "0"], "--parallel must be positive"),
-                          (["smoke", "--bogus"], "unrecognized arguments")):
+    for args, message in (
+        (["nope"], "unknown experiment 'nope'"),
+        (["smoke", "--budget", "huge"], "--budget"),
+        (["smoke", "--parallel", "0"], "--parallel must be positive"),
+        (["smoke", "--bogus"], "unrecognized arguments"),
+    ):
         p = run_script(SWEEP, [*args, "--results-dir", str(tmp_path / "r")], tmp_path, timeout=60)
         lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
         assert p.returncode == 2 and len(lines) == 1, p.stderr

@@ -1,0 +1,46 @@
+"""The shape of the three scripts: the run plumbing below one fence line is the same text in all of them, each
+script stands alone and names itself after its file, and every file passes ruff (format and lint)."""
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import pytest
+from conftest import ROOT, assert_one_line_error, run_script
+
+SCRIPTS = ["ppgi.py", "ppgi_cv.py", "ppgi_her.py"]
+FENCE = "# ---- run plumbing: nothing below this line changes what is learned ----\n"
+
+
+def parts(script):
+    text = open(os.path.join(ROOT, script)).read()
+    assert text.count(FENCE) == 1, f"{script} has no single fence line"
+    return text.split(FENCE)
+
+
+def test_the_plumbing_below_the_fence_is_the_same_text_in_all_three_scripts():
+    below = {s: parts(s)[1] for s in SCRIPTS}
+    assert below["ppgi.py"] == below["ppgi_cv.py"] == below["ppgi_her.py"]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_the_algorithm_above_the_fence_imports_no_project_file_and_ends_in_train(script):
+    above = parts(script)[0]
+    assert not re.search(r"^\s*(from|import)\s+(ppgi|ppgi_cv|ppgi_her|tests|benchmarks)\b", above, re.M)
+    assert re.findall(r"^def (\w+)", above, re.M)[-1] == "train"
+
+
+def test_a_renamed_copy_reports_its_own_name(tmp_path):
+    shutil.copy(os.path.join(ROOT, "ppgi.py"), tmp_path / "my_ppgi.py")
+    p = run_script(str(tmp_path / "my_ppgi.py"), ["--nu", "2"], tmp_path)
+    assert_one_line_error(p.returncode, p.stderr, "my_ppgi.py", "--nu must be in [0, 1], got 2.0", tmp_path)
+
+
+@pytest.mark.parametrize("command", [["format", "--check"], ["check"]], ids=" ".join)
+def test_every_file_passes_ruff(command):
+    ruff = shutil.which("ruff", path=os.path.dirname(sys.executable)) or shutil.which("ruff")
+    assert ruff, "ruff is in requirements.txt"
+    p = subprocess.run([ruff, *command, "."], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 0, p.stdout + p.stderr
