@@ -99,10 +99,11 @@ class Args:
     """env steps in D per epoch (4 episodes x 1000 steps in the thesis), split over the envs"""
     buffer_size: int = 1_000_000
     """replay buffer capacity in transitions"""
-    critic_iters: int = 4000
-    """critic minibatch steps per epoch: one per env step, as IPG's authors did (Sec. 5.2.1)"""
-    batch_size: int = 64
-    """off-policy batch N of each critic step"""
+    critic_iters: int = 1000
+    """critic minibatch steps per epoch: the thesis' 4-CPU runs of its MuJoCo code split train_qf_iters = 4000 over 4
+    MPI workers, 1000 steps each, gradients averaged (App. A.3); its 1-CPU default is 4000 steps of batch 64"""
+    batch_size: int = 256
+    """off-policy batch N of each critic step: 4 workers x 64, the single-learner equivalent of those runs"""
     policy_batch_size: int = 4000
     """M: states drawn from B for the policy's Q term, afresh each policy step (Fig. 6 caption)"""
     critic_lr: float = 1e-3
@@ -244,8 +245,7 @@ class Rollout(NamedTuple):
     """D, time-major [S, N, ...] for S vector steps of N envs."""
 
     obs: np.ndarray
-    action: np.ndarray  # the sample, for the PPO ratio
-    action_exec: np.ndarray  # clip(sample, low, high), sent to the env and stored in B
+    action: np.ndarray  # the sample a ~ pi, stored in B (Alg. 2 lines 8-9); the env gets clip(a)
     reward: np.ndarray
     next_obs: np.ndarray  # the final observation where an episode ended (never the reset observation)
     terminated: np.ndarray
@@ -259,12 +259,10 @@ def collect(envs, policy, obs, S, ep_ret, ep_len):
     n, obs_dim = obs.shape
     act_dim, low, high = envs.single_action_space.shape[0], envs.single_action_space.low, envs.single_action_space.high
     f32 = lambda *shape: np.zeros((S, n, *shape), np.float32)
-    d, finished = Rollout(f32(obs_dim), f32(act_dim), f32(act_dim), f32(), f32(obs_dim), f32(), f32()), []
+    d, finished = Rollout(f32(obs_dim), f32(act_dim), f32(), f32(obs_dim), f32(), f32()), []
     for t in range(S):
-        d.obs[t] = obs
-        a = policy(obs)
-        d.action[t], d.action_exec[t] = a, np.clip(a, low, high)
-        obs, rew, term, trunc, info = envs.step(d.action_exec[t])
+        d.obs[t], d.action[t] = obs, policy(obs)
+        obs, rew, term, trunc, info = envs.step(np.clip(d.action[t], low, high))
         obs = obs.astype(np.float32)  # float64 -> float32 at the boundary
         d.reward[t], d.terminated[t], d.done[t] = rew, term, term | trunc
         d.next_obs[t] = obs
@@ -340,7 +338,7 @@ def evaluate_model(env_id, model, seed, n_episodes):
 # ---------------------------------------------------------------- replay buffer B, kept on the device
 class Transition(NamedTuple):
     obs: jax.Array
-    action: jax.Array  # the executed action clip(a, low, high): what the env saw, what Q_w is fitted on
+    action: jax.Array  # the sampled a ~ pi (the env saw clip(a)): Q_w is fitted around mu, where Eq. 36 asks it
     reward: jax.Array
     next_obs: jax.Array  # the true next state, the final observation where an episode ended
     terminated: jax.Array  # 1 only for a true terminal state: no bootstrap in the Q target
@@ -402,11 +400,12 @@ def critic_phase(critic, critic_target, opt_state, actor, buf: Buffer, key, args
         updates, opt_state = opt.update(grads, opt_state, params)
         params = eqx.apply_updates(params, updates)
         target = jax.tree.map(lambda t, w: polyak * t + (1 - polyak) * w, target, params)  # Alg. 2 line 11
-        return (params, target, opt_state), loss
+        return (params, target, opt_state), (loss, y.mean(), y.max())
 
     init = (params, eqx.filter(critic_target, eqx.is_array), opt_state)
-    (params, target, opt_state), losses = lax.scan(step, init, jax.random.split(key, args.critic_iters))
-    return eqx.combine(params, static), eqx.combine(target, static), opt_state, losses.mean()
+    (params, target, opt_state), (loss, y_mean, y_max) = lax.scan(step, init, jax.random.split(key, args.critic_iters))
+    stats = dict(qf_loss=loss.mean(), q_target_mean=y_mean.mean(), q_target_max=y_max.max())
+    return eqx.combine(params, static), eqx.combine(target, static), opt_state, stats
 
 
 # ---------------------------------------------------------------- advantages (Alg. 2 line 12, Eq. 32)
@@ -467,7 +466,9 @@ def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_
     """Eq. 36: -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j)). Q_w is not differentiated
     (only `actor` is), and the Q term reaches the mean network only: log-std does not enter mu."""
     logp = actor.log_prob(x, a)
-    ratio = jnp.exp(logp - logp_old)
+    # nu = 1 has no PPO term: its log-ratio is masked, else exp overflows and 0 * inf is NaN in every gradient.
+    # The clamp keeps exp finite for nu < 1 too; ratios past e^20 carry no gradient through PPO's clip anyway.
+    ratio = jnp.exp(jnp.clip(jnp.where(nu < 1, logp - logp_old, 0.0), -20.0, 20.0))
     clipped = jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef)
     ppo = jnp.mean(jnp.minimum(ratio * learning_signal, clipped * learning_signal))
     q = jnp.mean(critic(xq, actor(xq)))
@@ -591,10 +592,10 @@ def train(args: Args, run):
         clock.append(time.time())
 
         # Alg. 2 line 9: B = B u D
-        buf = buffer_add(buf, Transition(*map(flat, (d.obs, d.action_exec, d.reward, d.next_obs, d.terminated))))
+        buf = buffer_add(buf, Transition(*map(flat, (d.obs, d.action, d.reward, d.next_obs, d.terminated))))
         # Alg. 2 lines 10-11: critic_iters steps on minibatches from B, Polyak after each
         key, kq, kp, kc = jax.random.split(L.key, 4)
-        critic, critic_target, critic_opt, qf_loss = critic_phase(
+        critic, critic_target, critic_opt, qstats = critic_phase(
             L.critic, L.critic_target, L.critic_opt, L.actor, buf, kq, args
         )
         L = L._replace(critic=critic, critic_target=critic_target, critic_opt=critic_opt, key=key)
@@ -618,11 +619,13 @@ def train(args: Args, run):
         value, value_opt, v_loss = value_phase(L.value, L.value_opt, data.obs, ret, args)
         L = L._replace(value=value, value_opt=value_opt)
         clock.append(time.time())
+        mu, space = host_mean(L.actor)(data.obs), envs.single_action_space  # where a runaway shows first
+        out_of_box = np.mean((mu < space.low) | (mu > space.high))
 
         # Bookkeeping: the NaN guard, an evaluation every eval_every epochs, the logs, a checkpoint when due
         losses = {
             f"losses/{k}": float(v)
-            for k, v in (dict(qf_loss=qf_loss, cv_abs_mean=jnp.abs(a_w).mean(), value_loss=v_loss) | pstats).items()
+            for k, v in (qstats | dict(cv_abs_mean=jnp.abs(a_w).mean(), value_loss=v_loss) | pstats).items()
         }
         run.check_finite(global_step, {"observations": d.next_obs, "rewards": d.reward} | losses | L._asdict())
         is_eval = epoch == num_epochs - 1 or (args.eval_every and (epoch + 1) % args.eval_every == 0)
@@ -637,6 +640,7 @@ def train(args: Args, run):
         }
         row |= {"charts/episodic_length": np.mean([n for _, n in finished]) if finished else ""}
         row["charts/policy_std"] = np.exp(np.asarray(L.actor.log_std)).mean()
+        row |= {"charts/mu_abs_mean": np.abs(mu).mean(), "charts/mu_out_of_box": out_of_box}
         run.log(
             row | dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock), strict=True))
         )
@@ -785,7 +789,9 @@ class Run(contextlib.ExitStack):
     def __init__(self, args: Args, run_dir=None, saved=None):
         super().__init__()
         self.args, self.saved, self.signum = args, saved, None
-        if run_dir is None:
+        if saved:  # a resumed run's config.json: the same, or with a larger --total-timesteps
+            save_json(os.path.join(run_dir, "config.json"), asdict(args) | dict(script=SCRIPT))
+        else:
             run_dir = os.path.join(
                 "runs", f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"
             )
@@ -950,10 +956,14 @@ def read_config(run_dir) -> dict:
 
 
 def load_run(args: Args, argv):
-    """--resume RUN_DIR: the run's own config.json and checkpoint, all checked before anything is touched."""
+    """--resume RUN_DIR [--total-timesteps N]: the run's own config.json and checkpoint, all checked before anything
+    is touched; a larger --total-timesteps extends the run, finished or not."""
     run_dir, given = args.resume, [a.split("=")[0] for a in argv if a.startswith("--") and not a.startswith("--resume")]
-    if given:
-        raise UsageError(f"--resume continues a run with its own config.json; drop {given[0]}")
+    if set(given) - {"--total-timesteps"}:
+        bad = next(g for g in given if g != "--total-timesteps")
+        raise UsageError(
+            f"--resume continues a run with its own config.json (--total-timesteps may extend it); drop {bad}"
+        )
     if not os.path.isdir(run_dir):
         raise UsageError(f"no run folder {run_dir}")
     cfg, path = read_config(run_dir), os.path.join(run_dir, CHECKPOINT)
@@ -970,14 +980,22 @@ def load_run(args: Args, argv):
         raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
     if script != SCRIPT:
         raise UsageError(f"{path} was written by {script}, not {SCRIPT}")
-    k = next((f.name for f in fields(Args) if theirs.get(f.name) != cfg[f.name]), None)
+    k = next((f.name for f in fields(Args) if f.name != "total_timesteps" and theirs.get(f.name) != cfg[f.name]), None)
     if k:
         raise UsageError(
             f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, config.json says {cfg[k]!r}"
         )
-    args = check_args(Args(**{f.name: cfg[f.name] for f in fields(Args)}))
-    if saved["global_step"] >= args.total_timesteps // steps_per_round(args) * steps_per_round(args):
-        raise UsageError(f"{run_dir} has finished ({saved['global_step']} steps); nothing to resume")
+    total = args.total_timesteps if "--total-timesteps" in given else cfg["total_timesteps"]
+    args, step = (
+        check_args(Args(**{f.name: cfg[f.name] for f in fields(Args)} | dict(total_timesteps=total))),
+        saved["global_step"],
+    )
+    if "--total-timesteps" in given and args.total_timesteps // steps_per_round(args) * steps_per_round(args) <= step:
+        raise UsageError(f"--total-timesteps {total} does not extend {run_dir}, which is at step {step} already")
+    if step >= args.total_timesteps // steps_per_round(args) * steps_per_round(args):
+        raise UsageError(
+            f"{run_dir} has finished ({step} steps); nothing to resume (a larger --total-timesteps extends it)"
+        )
     return args, run_dir, saved
 
 

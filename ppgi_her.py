@@ -112,13 +112,17 @@ class Args:
     critic_iters: int = 40
     """critic minibatch steps per cycle (Sec. 5.3; Appendix A.3 says 80, the original code used 40)"""
     batch_size: int | None = None
-    """off-policy batch N (critic) = M (policy Q term); default 256 FetchReach, 1024 otherwise (Sec. 6.3.3)"""
+    """off-policy batch N (critic) = M (policy Q term); default 1024 FetchReach, 4096 otherwise: the thesis' 256 and
+    1024 (Sec. 6.3.3) on each of its 4 MPI workers, whose gradients were averaged (App. A.3)"""
     critic_lr: float = 1e-3
     """Adam learning rate of the off-policy critic Q_w"""
     polyak: float = 0.95
     """target network w' <- rho w' + (1 - rho) w, once per cycle (Alg. 2 line 11)"""
     clip_target: bool = False
     """clip the critic target to [-1/(1-gamma), 0] (not in the thesis; off by default)"""
+    action_l2: float = 0.0
+    """add C * mean(mu^2) over the Q-term states to the policy loss, DDPG+HER's action penalty (not in the thesis;
+    0: off)"""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy"""
     pi_iters: int = 40
@@ -126,7 +130,7 @@ class Args:
     clip_coef: float = 0.2
     """PPO clip epsilon"""
     target_kl: float = 0.01
-    """early-stop the policy steps when approx. KL > 1.5 x target-kl (spinningup's rule; only if nu < 1)"""
+    """early-stop the policy steps once approx. KL > target-kl (the original HER code's rule; only if nu < 1)"""
     vf_lr: float = 1e-3
     """Adam learning rate of the on-policy critic V_u"""
     v_iters: int = 40
@@ -142,7 +146,7 @@ class Args:
 # Range tables (checked first), and the update round of Alg. 2
 POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every
     cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step""".split()
-NON_NEGATIVE, FRACTIONS = ["her_k", "checkpoint_every"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
+NON_NEGATIVE, FRACTIONS = ["her_k", "checkpoint_every", "action_l2"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
 ROUND = "cycle"
 steps_per_round = lambda args: args.episodes_per_cycle * gym.spec(args.env_id).max_episode_steps
 
@@ -160,7 +164,7 @@ def resolve_args(args: Args) -> Args:
     ]:
         if bad:
             raise UsageError(msg)
-    nu, batch_size, cycles = (0.4, 256, 10) if reach else (0.8, 1024, 16)
+    nu, batch_size, cycles = (0.4, 1024, 10) if reach else (0.8, 4096, 16)
     defaults = dict(batch_size=args.batch_size or batch_size, cycles_per_epoch=args.cycles_per_epoch or cycles)
     return replace(args, env_id=env_id, num_envs=num_envs, nu=nu if args.nu is None else args.nu, **defaults)
 
@@ -287,8 +291,7 @@ class Episodes(NamedTuple):
     obs: np.ndarray  # [E, T+1, obs_dim]
     ag: np.ndarray  # [E, T+1, goal_dim]: achieved goals
     goal: np.ndarray  # [E, goal_dim]: the desired goal, fixed within a Fetch episode
-    action: np.ndarray  # [E, T, act_dim]: the sample, for the PPO ratio
-    action_exec: np.ndarray  # [E, T, act_dim]: clip(sample, low, high), sent to the env and stored in B
+    action: np.ndarray  # [E, T, act_dim]: the sample a ~ pi, stored in B (Alg. 1 line 8); the env gets clip(a)
     reward: np.ndarray  # [E, T]
     success: np.ndarray  # [E]: info["is_success"] at the final step
     success_any: np.ndarray  # [E]: success at any step (what the original code counted)
@@ -300,7 +303,7 @@ def run_episodes(envs, policy, n_episodes, T, frames=None) -> Episodes:
     is rendered into it."""
     n, (obs_dim, goal_dim), space = envs.num_envs, env_dims(envs.single_observation_space), envs.single_action_space
     E = -(-n_episodes // n) * n
-    shapes = [(T + 1, obs_dim), (T + 1, goal_dim), (goal_dim,), (T, *space.shape), (T, *space.shape), (T,)]
+    shapes = [(T + 1, obs_dim), (T + 1, goal_dim), (goal_dim,), (T, *space.shape), (T,)]
     out = Episodes(*(np.zeros((E, *shape), np.float32) for shape in shapes), np.zeros(E, bool), np.zeros(E, bool))
     for i in (slice(j, j + n) for j in range(0, E, n)):
         o, _ = envs.reset()
@@ -310,8 +313,7 @@ def run_episodes(envs, policy, n_episodes, T, frames=None) -> Episodes:
                 frames.append(envs.render()[0])
             out.obs[i, t], out.ag[i, t] = o["observation"], o["achieved_goal"]  # float64 -> float32 here
             out.action[i, t] = policy(out.obs[i, t], out.goal[i])
-            out.action_exec[i, t] = np.clip(out.action[i, t], space.low, space.high)
-            o, out.reward[i, t], _, _, info = envs.step(out.action_exec[i, t])
+            o, out.reward[i, t], _, _, info = envs.step(np.clip(out.action[i, t], space.low, space.high))
             out.success_any[i] |= info["is_success"] > 0
         out.obs[i, T], out.ag[i, T], out.success[i] = o["observation"], o["achieved_goal"], info["is_success"] > 0
     return Episodes(*(x[:n_episodes] for x in out))
@@ -465,14 +467,16 @@ def critic_phase(critic, critic_target, opt_state, actor, norm, batches: Transit
         y = mb.reward + gamma * critic_target(x_next, actor(x_next))
         if args.clip_target:  # a static flag: returns lie in [-1/(1-gamma), 0] for rewards in {-1, 0}
             y = jnp.clip(y, -1.0 / (1.0 - gamma), 0.0)
+        # A critic fitted on the sampled action a ~ pi sees actions around mu, where Eq. 36 queries it.
         q_loss = lambda c: jnp.mean((c(x, mb.action) - lax.stop_gradient(y)) ** 2)  # Eq. 27
         loss, grads = eqx.filter_value_and_grad(q_loss)(eqx.combine(params, static))
         updates, opt_state = opt.update(grads, opt_state, params)
-        return (eqx.apply_updates(params, updates), opt_state), loss
+        return (eqx.apply_updates(params, updates), opt_state), (loss, y.mean(), y.max())
 
-    (params, opt_state), losses = lax.scan(step, (params, opt_state), batches)
+    (params, opt_state), (loss, y_mean, y_max) = lax.scan(step, (params, opt_state), batches)
     target = jax.tree.map(lambda t, w: polyak * t + (1 - polyak) * w, eqx.filter(critic_target, eqx.is_array), params)
-    return eqx.combine(params, static), eqx.combine(target, static), opt_state, losses.mean()
+    stats = dict(qf_loss=loss.mean(), q_target_mean=y_mean.mean(), q_target_max=y_max.max())
+    return eqx.combine(params, static), eqx.combine(target, static), opt_state, stats
 
 
 # ---------------------------------------------------------------- advantages (Alg. 2 line 12, Eq. 32)
@@ -512,22 +516,25 @@ class OnPolicyBatch(NamedTuple):
     learning_signal: jax.Array  # Alg. 2 lines 13-19: A_hat without the control variate
 
 
-def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef):
-    """Eq. 36: -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j)). Q_w is not differentiated
-    (only `actor` is), and the Q term reaches the mean network only: log-std does not enter mu."""
+def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef, action_l2=0.0):
+    """Eq. 36: -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j)) [+ action_l2 * mean_j mu_theta(s_j)^2].
+    Q_w is not differentiated (only `actor` is), and the Q term reaches the mean network only."""
     logp = actor.log_prob(x, a)
-    ratio = jnp.exp(logp - logp_old)
+    # nu = 1 has no PPO term: its log-ratio is masked, else exp overflows and 0 * inf is NaN in every gradient.
+    # The clamp keeps exp finite for nu < 1 too; ratios past e^20 carry no gradient through PPO's clip anyway.
+    ratio = jnp.exp(jnp.clip(jnp.where(nu < 1, logp - logp_old, 0.0), -20.0, 20.0))
     clipped = jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef)
     ppo = jnp.mean(jnp.minimum(ratio * learning_signal, clipped * learning_signal))
-    q = jnp.mean(critic(xq, actor(xq)))
+    mu_q = actor(xq)
+    q = jnp.mean(critic(xq, mu_q))
     aux = dict(approx_kl=jnp.mean(logp_old - logp), clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef))
-    return -(1 - nu) * ppo - b * q, aux | dict(ppo_objective=ppo, q_objective=q)
+    return -(1 - nu) * ppo - b * q + action_l2 * jnp.mean(mu_q**2), aux | dict(ppo_objective=ppo, q_objective=q)
 
 
 @eqx.filter_jit
 def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_goal, nu, b, args: Args):
     """Alg. 2 lines 20-21: full-batch Adam steps, a fresh draw of M states from B per step (q_obs/q_goal are
-    [pi_iters, M, ...]). Early stop when approx. KL > 1.5 x target (only if nu < 1)."""
+    [pi_iters, M, ...]). Early stop once approx. KL > target_kl (the original HER code's rule; only if nu < 1)."""
     x = net_input(norm, data.obs, data.goal)
     # pi_theta_k is evaluated here with the normaliser of this update, so the first ratio is exactly 1.
     logp_old = lax.stop_gradient(actor.log_prob(x, data.action))
@@ -547,8 +554,9 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
             nu,
             b,
             args.clip_coef,
+            args.action_l2,
         )
-        stopped = stopped | ((aux["approx_kl"] > 1.5 * args.target_kl) & (nu < 1))
+        stopped = stopped | ((aux["approx_kl"] > args.target_kl) & (nu < 1))
         updates, new_opt_state = opt.update(grads, opt_state, params)
         new = (eqx.apply_updates(params, updates), new_opt_state)
         params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), (params, opt_state), new)
@@ -609,7 +617,8 @@ def train(args: Args, run):
     num_cycles = args.total_timesteps // (E * T)
     # Fixed 50-step episodes, all envs reset together: no autoreset. The env processes fork before JAX starts.
     mode = gym.vector.AutoresetMode.DISABLED
-    envs, _ = make_vector_env(args.env_id, args.num_envs, args.seed, mode, args.capture_video)
+    envs, _ = make_vector_env(args.env_id, args.num_envs, args.seed, mode)
+    eval_envs, _ = make_vector_env(args.env_id, 1, args.seed + 10_000, mode, args.capture_video)  # its own, in here
     compute_reward = make_env(args.env_id)().unwrapped.compute_reward  # vectorised over a batch
     (obs_dim, goal_dim), act_dim = env_dims(envs.single_observation_space), envs.single_action_space.shape[0]
     actor, critic, value = build_models(obs_dim, goal_dim, act_dim, args.policy_std, jax.random.PRNGKey(args.seed))
@@ -625,6 +634,7 @@ def train(args: Args, run):
     if restored:
         (L, buf), host = restored
         envs.set_attr("state", host["envs"])
+        eval_envs.set_attr("state", host["eval_envs"])
         rng.bit_generator.state, start, last_eval = host["rng"], host["cycle"], host["last_eval"]
 
     for cycle in range(start, num_cycles):
@@ -636,7 +646,7 @@ def train(args: Args, run):
         clock.append(time.time())
 
         # Alg. 2 line 9: B = B u D; then App. A.4: the normaliser, from this cycle's states and HER-sampled goals
-        buf = buffer_add(buf, ep.obs, ep.ag, np.repeat(ep.goal[:, None], T, 1), ep.action_exec, ep.reward)
+        buf = buffer_add(buf, ep.obs, ep.ag, np.repeat(ep.goal[:, None], T, 1), ep.action, ep.reward)
         newest = (buf.ptr - E + np.arange(E)) % len(buf.rewards)
         fresh = her_sample(buf, rng.choice(newest, E * T), rng.integers(0, T, E * T), rng, future_p, compute_reward)
         L = L._replace(obs_stats=L.obs_stats.update(ep.obs), goal_stats=L.goal_stats.update(fresh.goal))
@@ -644,7 +654,7 @@ def train(args: Args, run):
 
         # Alg. 2 lines 10-11: critic_iters steps on HER minibatches from B, then the Polyak update
         batches = sample_batches(buf, rng, args.critic_iters, args.batch_size, future_p, compute_reward)
-        critic, critic_target, critic_opt, qf_loss = critic_phase(
+        critic, critic_target, critic_opt, qstats = critic_phase(
             L.critic, L.critic_target, L.critic_opt, L.actor, norm, batches, args
         )
         L = L._replace(critic=critic, critic_target=critic_target, critic_opt=critic_opt)
@@ -668,31 +678,36 @@ def train(args: Args, run):
         value, value_opt, v_loss = value_phase(L.value, L.value_opt, norm, obs, goal, ret.T.reshape(-1), args)
         L = L._replace(value=value, value_opt=value_opt)
         clock.append(time.time())
+        mu = host_mean(L.actor)(net_input(jax.tree.map(np.asarray, norm), obs, goal, np))  # where a runaway shows first
+        out_of_box = np.mean((mu < space.low) | (mu > space.high))
 
         # Bookkeeping: the NaN guard, an evaluation every epoch, the logs, a checkpoint when due
-        losses = {f"losses/{k}": float(v) for k, v in (dict(qf_loss=qf_loss, value_loss=v_loss) | pstats).items()}
+        losses = {f"losses/{k}": float(v) for k, v in (qstats | dict(value_loss=v_loss) | pstats).items()}
         run.check_finite(global_step, {"observations": ep.obs, "achieved goals": ep.ag} | losses | L._asdict())
         epoch_end = (cycle + 1) % args.cycles_per_epoch == 0
         is_eval = epoch_end or cycle == num_cycles - 1
         if is_eval:
             frames = [] if args.capture_video else None
-            last_eval = evaluate(envs, L.actor, norm, args.n_eval_episodes, T, frames)
-            run.save_video(frames, global_step, envs.metadata.get("render_fps", 25))
+            last_eval = evaluate(eval_envs, L.actor, norm, args.n_eval_episodes, T, frames)
+            run.save_video(frames, global_step, eval_envs.metadata.get("render_fps", 25))
         row = dict(global_step=global_step, epoch=epoch, cycle=cycle) | {"charts/nu": nu} | losses
         row |= {"charts/episodic_return": ep.reward.sum(1).mean(), "charts/success_rate": ep.success.mean()}
         row |= {"charts/success_rate_any": ep.success_any.mean(), "charts/policy_std": np.exp(L.actor.log_std).mean()}
+        row |= {"charts/mu_abs_mean": np.abs(mu).mean(), "charts/mu_out_of_box": out_of_box}
         row |= {f"eval/{k}": last_eval[k] if is_eval else "" for k in EVAL_KEYS}
         run.log(
             row | dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock), strict=True))
         )
         model = (L.actor, L.critic, L.obs_stats, L.goal_stats)
         host = dict(cycle=cycle + 1, last_eval=last_eval, rng=rng.bit_generator.state)
-        snapshot = lambda: ((L, filled(buf)), host | dict(envs=envs.get_attr("state")), model)
+        envs_state = lambda: dict(envs=envs.get_attr("state"), eval_envs=eval_envs.get_attr("state"))
+        snapshot = lambda: ((L, filled(buf)), host | envs_state(), model)
         run.end_round(global_step, epoch, epoch_end, snapshot)
 
     if args.save_model:
         run.save_model(model)
     envs.close()
+    eval_envs.close()
 
 
 # ---- run plumbing: nothing below this line changes what is learned ----
@@ -829,7 +844,9 @@ class Run(contextlib.ExitStack):
     def __init__(self, args: Args, run_dir=None, saved=None):
         super().__init__()
         self.args, self.saved, self.signum = args, saved, None
-        if run_dir is None:
+        if saved:  # a resumed run's config.json: the same, or with a larger --total-timesteps
+            save_json(os.path.join(run_dir, "config.json"), asdict(args) | dict(script=SCRIPT))
+        else:
             run_dir = os.path.join(
                 "runs", f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"
             )
@@ -994,10 +1011,14 @@ def read_config(run_dir) -> dict:
 
 
 def load_run(args: Args, argv):
-    """--resume RUN_DIR: the run's own config.json and checkpoint, all checked before anything is touched."""
+    """--resume RUN_DIR [--total-timesteps N]: the run's own config.json and checkpoint, all checked before anything
+    is touched; a larger --total-timesteps extends the run, finished or not."""
     run_dir, given = args.resume, [a.split("=")[0] for a in argv if a.startswith("--") and not a.startswith("--resume")]
-    if given:
-        raise UsageError(f"--resume continues a run with its own config.json; drop {given[0]}")
+    if set(given) - {"--total-timesteps"}:
+        bad = next(g for g in given if g != "--total-timesteps")
+        raise UsageError(
+            f"--resume continues a run with its own config.json (--total-timesteps may extend it); drop {bad}"
+        )
     if not os.path.isdir(run_dir):
         raise UsageError(f"no run folder {run_dir}")
     cfg, path = read_config(run_dir), os.path.join(run_dir, CHECKPOINT)
@@ -1014,14 +1035,22 @@ def load_run(args: Args, argv):
         raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
     if script != SCRIPT:
         raise UsageError(f"{path} was written by {script}, not {SCRIPT}")
-    k = next((f.name for f in fields(Args) if theirs.get(f.name) != cfg[f.name]), None)
+    k = next((f.name for f in fields(Args) if f.name != "total_timesteps" and theirs.get(f.name) != cfg[f.name]), None)
     if k:
         raise UsageError(
             f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, config.json says {cfg[k]!r}"
         )
-    args = check_args(Args(**{f.name: cfg[f.name] for f in fields(Args)}))
-    if saved["global_step"] >= args.total_timesteps // steps_per_round(args) * steps_per_round(args):
-        raise UsageError(f"{run_dir} has finished ({saved['global_step']} steps); nothing to resume")
+    total = args.total_timesteps if "--total-timesteps" in given else cfg["total_timesteps"]
+    args, step = (
+        check_args(Args(**{f.name: cfg[f.name] for f in fields(Args)} | dict(total_timesteps=total))),
+        saved["global_step"],
+    )
+    if "--total-timesteps" in given and args.total_timesteps // steps_per_round(args) * steps_per_round(args) <= step:
+        raise UsageError(f"--total-timesteps {total} does not extend {run_dir}, which is at step {step} already")
+    if step >= args.total_timesteps // steps_per_round(args) * steps_per_round(args):
+        raise UsageError(
+            f"{run_dir} has finished ({step} steps); nothing to resume (a larger --total-timesteps extends it)"
+        )
     return args, run_dir, saved
 
 

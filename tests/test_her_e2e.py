@@ -135,6 +135,7 @@ BAD_INPUTS = [
     (["--buffer-size", "100"], "must hold one cycle"),
     (["--policy-std", "0"], "--policy-std must be positive"),
     (["--her-k", "-1"], "--her-k must be >= 0"),
+    (["--action-l2", "-1"], "--action-l2 must be >= 0, got -1.0"),
     (["--eval-model", "missing/model.eqx"], "no saved model at missing/model.eqx"),
     (["--gamma", "1", "--clip-target"], "--clip-target needs --gamma below 1"),
 ]

@@ -236,9 +236,9 @@ def test_policy_phase_climbs_q_and_leaves_the_critic_alone():
 
 
 def test_kl_early_stop_when_nu_below_one():
-    # big steps (lr 3e-2): the KL passes 1.5 x 0.01 within a few of the 40 iterations
+    # big steps (lr 3e-2): the KL passes 0.01 (the original HER code's rule) within a few of the 40 iterations
     *_, st = run_policy_phase(4, 40, 3e-2, 0.5)
-    assert 0 < int(st["pi_iters"]) < 40 and float(st["approx_kl"]) > 0.015  # the KL that stopped it is logged
+    assert 0 < int(st["pi_iters"]) < 40 and float(st["approx_kl"]) > 0.01  # the KL that stopped it is logged
 
 
 def test_nu_schedule_follows_section_6_3_5():

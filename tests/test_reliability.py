@@ -129,11 +129,23 @@ def test_periodic_checkpoints_keep_models_that_evaluate_and_a_finished_run_does_
     p = run(script, "--eval-model", os.path.join(run_dir, "models", models[0]), "--n-eval-episodes", "1")
     assert p.returncode == 0, p.stderr
     p = run(script, "--resume", os.path.relpath(run_dir, tmp_path))
-    assert (
-        p.returncode == 2
-        and p.stderr.strip()
-        == f"{script}: error: {os.path.relpath(run_dir, tmp_path)} has finished ({steps[-1]} steps); nothing to resume"
+    assert p.returncode == 2 and p.stderr.strip() == (
+        f"{script}: error: {os.path.relpath(run_dir, tmp_path)} has finished ({steps[-1]} steps); nothing to resume "
+        "(a larger --total-timesteps extends it)"
     )
+
+    # A larger --total-timesteps extends the finished run: its training curve is a longer run's, row for row (the
+    # evaluation made at the old end shifts the eval envs' stream, so eval columns are left out).
+    longer = 2 * steps[-1]
+    p = run(script, "--resume", os.path.relpath(run_dir, tmp_path), "--total-timesteps", str(longer))
+    assert p.returncode == 0, p.stderr
+    assert json.load(open(os.path.join(run_dir, "config.json")))["total_timesteps"] == longer
+    straight = tmp_path / "straight"
+    straight.mkdir()
+    p = run(script, *TINY[script], "--checkpoint-every", "1", "--total-timesteps", str(longer), cwd=straight)
+    assert p.returncode == 0, p.stderr
+    no_eval = lambda rs: [{k: v for k, v in r.items() if not k.startswith("eval/")} for r in rs]
+    assert no_eval(rows(run_dir)) == no_eval(rows(only_run(straight)))
 
 
 def test_nan_in_an_observation_stops_the_run_naming_it_and_keeps_the_last_good_checkpoint(run, tmp_path):
@@ -311,7 +323,7 @@ def stopped(tmp_path_factory):
 # "<script>: error: ...", and every file of every run folder byte for byte as before.
 RESUME_CASES = [
     ("a run folder that does not exist", "missing", "no run folder"),
-    ("another flag beside --resume", "extra", "--resume continues a run with its own config.json; drop --seed"),
+    ("another flag beside --resume", "extra", "its own config.json (--total-timesteps may extend it); drop --seed"),
     ("a folder without config.json", "noconfig", "is missing or is not the config of a"),
     ("a run with no checkpoint yet", "nockpt", "nothing to resume (see --checkpoint-every)"),
     ("a truncated checkpoint", "truncated", "it is truncated or not a checkpoint"),
@@ -319,6 +331,7 @@ RESUME_CASES = [
     ("another script's run folder", "otherscript", "is missing or is not the config of a"),
     ("another script's checkpoint in this run", "otherckpt", "was written by"),
     ("the checkpoint of a run with another config", "otherconfig", "is another run's checkpoint: its"),
+    ("a --total-timesteps that does not extend the run", "shorter", "does not extend"),
 ]
 
 
@@ -349,6 +362,8 @@ def test_bad_resume_gets_one_line_and_loses_nothing(stopped, cli, tmp_path, scri
         shutil.copytree(stopped[other], work)
     elif case == "otherckpt":
         shutil.copy(os.path.join(stopped[other], "checkpoint.ckpt"), ckpt)
+    elif case == "shorter":
+        args += ["--total-timesteps", "100"]
     elif case == "otherconfig":
         cfg = json.load(open(work / "config.json"))
         cfg["seed"] = 7
