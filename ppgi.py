@@ -297,8 +297,7 @@ def make_policy(actor, rng, deterministic=False):
 
 
 def evaluate(env, actor, n_episodes, frames=None):
-    """Mean return and length of n episodes with the deterministic mean action, on an env of its own. With a
-    `frames` list, the first episode's rendered frames are appended to it."""
+    """Mean return and length of n episodes of the deterministic mean action; `frames` gets the first one's frames."""
     policy, returns, lengths = make_policy(actor, None, deterministic=True), [], []
     low, high = env.action_space.low, env.action_space.high
     for i in range(n_episodes):
@@ -317,9 +316,8 @@ def evaluate(env, actor, n_episodes, frames=None):
 def model_like(env_id):
     """What --save-model writes: policy and critic, shaped for env_id (to load a saved model into)."""
     env = make_env(env_id)()
-    actor, critic, _ = build_models(
-        env.observation_space.shape[0], env.action_space.shape[0], 1.0, jax.random.PRNGKey(0)
-    )
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    actor, critic, _ = build_models(obs_dim, act_dim, 1.0, jax.random.PRNGKey(0))
     env.close()
     return actor, critic
 
@@ -382,8 +380,7 @@ def q_target(critic_target, actor, mb: Transition, gamma):
 
 @eqx.filter_jit
 def critic_phase(critic, critic_target, opt_state, actor, buf: Buffer, key, args: Args):
-    """Alg. 2 lines 10-11: critic_iters Adam steps on minibatches drawn uniformly from B, with a Polyak update
-    of the target after every step (DDPG-style)."""
+    """Alg. 2 lines 10-11: critic_iters Adam steps on uniform minibatches from B, each then a Polyak update (DDPG)."""
     params, static = eqx.partition(critic, eqx.is_array)
     opt, polyak = optax.adam(args.critic_lr), args.polyak
 
@@ -466,18 +463,8 @@ def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key
     def step(carry, k):
         params, opt_state, stopped = carry
         xq = buf.data.obs[sample_indices(k, buf, args.policy_batch_size, args.eta == "recent")]
-        (loss, aux), grads = loss_fn(
-            eqx.combine(params, static),
-            critic,
-            data.obs,
-            data.action,
-            logp_old,
-            data.learning_signal,
-            xq,
-            nu,
-            b,
-            args.clip_coef,
-        )
+        batch = (data.obs, data.action, logp_old, data.learning_signal, xq)
+        (loss, aux), grads = loss_fn(eqx.combine(params, static), critic, *batch, nu, b, args.clip_coef)
         stopped = stopped | ((aux["approx_kl"] > 1.5 * args.target_kl) & (nu < 1))
         updates, new_opt_state = opt.update(grads, opt_state, params)
         new = (eqx.apply_updates(params, updates), new_opt_state)
@@ -549,18 +536,15 @@ def train(args: Args, run):
     opts = init(args.policy_lr, actor), init(args.critic_lr, critic), init(args.vf_lr, value)
     L = Learner(actor, critic, critic, value, *opts, key)  # the target critic starts as Q_w
     buf = buffer_init(args.buffer_size, obs_dim, act_dim)  # allocated in full: it never grows
-    print(
-        f"replay buffer: {sum(x.nbytes for x in buf.data) / 2**20:.1f} MiB for {args.buffer_size} transitions",
-        file=sys.stderr,
-    )
+    mib = sum(x.nbytes for x in buf.data) / 2**20
+    print(f"replay buffer: {mib:.1f} MiB for {args.buffer_size} transitions", file=sys.stderr)
     ep_ret, ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64)
     start, last_return = 0, float("nan")
     restored = run.begin(num_epochs * args.steps_per_epoch, (L, buf))
     if restored:
         (L, buf), host = restored
         envs.set_attr("state", host["envs"])
-        eval_env.state = host["eval_env"]
-        rng.bit_generator.state = host["rng"]
+        eval_env.state, rng.bit_generator.state = host["eval_env"], host["rng"]
         obs, ep_ret, ep_len, start, last_return = (host[k] for k in ("obs", "ep_ret", "ep_len", "epoch", "last_return"))
     flat = lambda x: x.reshape(S * args.num_envs, *x.shape[2:])  # [S, N, ...] -> [S*N, ...]
 
@@ -574,10 +558,8 @@ def train(args: Args, run):
         buf = buffer_add(buf, Transition(*map(flat, (d.obs, d.action, d.reward, d.next_obs, d.terminated))))
         # Alg. 2 lines 10-11: critic_iters steps on minibatches from B, Polyak after each
         key, kq, kp = jax.random.split(L.key, 3)
-        critic, critic_target, critic_opt, qstats = critic_phase(
-            L.critic, L.critic_target, L.critic_opt, L.actor, buf, kq, args
-        )
-        L = L._replace(critic=critic, critic_target=critic_target, critic_opt=critic_opt, key=key)
+        critic, target, opt, qstats = critic_phase(L.critic, L.critic_target, L.critic_opt, L.actor, buf, kq, args)
+        L = L._replace(critic=critic, critic_target=target, critic_opt=opt, key=key)
         clock.append(time.time())
 
         # Alg. 2 line 12: GAE on D with V_u
@@ -586,13 +568,13 @@ def train(args: Args, run):
         data = OnPolicyBatch(flat(d.obs), flat(d.action), adv)
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
-        actor, actor_opt, pstats = policy_phase(L.actor, L.actor_opt, L.critic, data, buf, kp, nu_j, nu_j, args)
-        L = L._replace(actor=actor, actor_opt=actor_opt)
+        actor, opt, pstats = policy_phase(L.actor, L.actor_opt, L.critic, data, buf, kp, nu_j, nu_j, args)
+        L = L._replace(actor=actor, actor_opt=opt)
         clock.append(time.time())
 
         # Alg. 2 line 22: V_u on the returns-to-go of D
-        value, value_opt, v_loss = value_phase(L.value, L.value_opt, data.obs, ret, args)
-        L = L._replace(value=value, value_opt=value_opt)
+        value, opt, v_loss = value_phase(L.value, L.value_opt, data.obs, ret, args)
+        L = L._replace(value=value, value_opt=opt)
         clock.append(time.time())
         mu, space = host_mean(L.actor)(data.obs), envs.single_action_space  # where a runaway shows first
         out_of_box = np.mean((mu < space.low) | (mu > space.high))
@@ -606,16 +588,13 @@ def train(args: Args, run):
         run.save_video(frames, global_step, eval_env.metadata["render_fps"])
         last_return = float(np.mean([r for r, _ in finished])) if finished else last_return
         row = dict(global_step=global_step, epoch=epoch) | {"charts/nu": nu, "charts/episodes": len(finished)} | losses
-        row |= {
-            "charts/episodic_return": last_return if finished else "",
-            "eval/episodic_return": ev.get("episodic_return", ""),
-        }
-        row |= {"charts/episodic_length": np.mean([n for _, n in finished]) if finished else ""}
+        row["charts/episodic_return"] = last_return if finished else ""
+        row["eval/episodic_return"] = ev.get("episodic_return", "")
+        row["charts/episodic_length"] = np.mean([n for _, n in finished]) if finished else ""
         row["charts/policy_std"] = np.exp(np.asarray(L.actor.log_std)).mean()
         row |= {"charts/mu_abs_mean": np.abs(mu).mean(), "charts/mu_out_of_box": out_of_box}
-        run.log(
-            row | dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock), strict=True))
-        )
+        times = dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock), strict=True))
+        run.log(row | times)
         host = dict(epoch=epoch + 1, last_return=last_return, rng=rng.bit_generator.state, obs=obs, ep_ret=ep_ret)
         host |= dict(ep_len=ep_len, eval_env=eval_env.state)
         snapshot = lambda: ((L, filled(buf)), host | dict(envs=envs.get_attr("state")), (L.actor, L.critic))
@@ -641,11 +620,7 @@ class UsageError(Exception):
 
 
 class Stopped(Exception):
-    """The run stopped before its end (a signal, or NaN/inf): one line on stderr and exit with `code`."""
-
-    def __init__(self, msg, code):
-        super().__init__(msg)
-        self.code = code
+    """Stopped(message, exit code): the run stopped before its end (a signal, or NaN/inf); one line on stderr."""
 
 
 class Resumable(gym.Wrapper):
@@ -654,10 +629,8 @@ class Resumable(gym.Wrapper):
 
     @property
     def state(self):
-        u = self.env.unwrapped
-        return dict(
-            data=u.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=u.np_random.bit_generator.state
-        )
+        u, elapsed = self.env.unwrapped, self.env.get_wrapper_attr("_elapsed_steps")
+        return dict(data=u.data, elapsed=elapsed, rng=u.np_random.bit_generator.state)
 
     @state.setter
     def state(self, s):
@@ -681,13 +654,10 @@ def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
 
 def check_args(args: Args) -> Args:
     """The range tables, the script's own checks and defaults (resolve_args), then what the extras need."""
-    for names, ok, what in (
-        (POSITIVE, lambda v: v > 0, "positive"),
-        (NON_NEGATIVE, lambda v: v >= 0, ">= 0"),
-        (FRACTIONS, lambda v: 0 <= v <= 1, "in [0, 1]"),
-    ):
+    ranges = {"positive": lambda v: v > 0, ">= 0": lambda v: v >= 0, "in [0, 1]": lambda v: 0 <= v <= 1}
+    for names, what in (POSITIVE, "positive"), (NON_NEGATIVE, ">= 0"), (FRACTIONS, "in [0, 1]"):
         for name, v in ((name, getattr(args, name)) for name in names):
-            if v is not None and not ok(v):
+            if v is not None and not ranges[what](v):
                 raise UsageError(f"--{name.replace('_', '-')} must be {what}, got {v}")
     args = resolve_args(args)
     if args.capture_video:  # render a frame and load the encoder in a forked child: EGL made here would hang the envs
@@ -710,8 +680,7 @@ def render_check(env_id, conn):
         env.reset(seed=0)
         env.render()
         env.close()
-        import imageio_ffmpeg  # noqa: F401 - writes the mp4 files
-
+        importlib.import_module("imageio_ffmpeg")  # writes the mp4 files
         conn.send("")
     except Exception as e:
         conn.send(f"{type(e).__name__}: {e}".splitlines()[0])
@@ -726,53 +695,37 @@ def write_atomic(path, write, mode="wb"):
     os.replace(f"{path}.tmp", path)
 
 
-def save_json(path, obj):
-    write_atomic(path, lambda f: json.dump(obj, f, indent=2), "w")
-
-
-def save_model(path, model):
-    write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
-
-
 def put_arrays(arrays, like):
-    """A checkpoint's arrays in the structure of `like` (a replay buffer's were saved to their filled rows)."""
+    """A checkpoint's arrays in the structure of `like`; a replay buffer's, saved to its filled rows, padded with 0."""
     leaves, static = eqx.partition(like, eqx.is_array_like)
     flat, treedef = jax.tree.flatten(leaves)
-    fits = lambda a, x: (
-        a.dtype == np.asarray(x).dtype
-        and (a.shape == np.shape(x) or (a.ndim > 0 and a.shape[1:] == np.shape(x)[1:] and len(a) <= len(x)))
-    )
-    if len(arrays) != len(flat) or not all(map(fits, arrays, flat)):
+    full = [np.zeros(np.shape(x), np.asarray(x).dtype) for x in flat]
+    # the same dtype and trailing shape, and no more rows (tuples compare their first differing entry)
+    fits = lambda a, f: a.dtype == f.dtype and a.ndim == f.ndim and a.shape[1:] == f.shape[1:] and a.shape <= f.shape
+    if len(arrays) != len(flat) or not all(map(fits, arrays, full)):
         raise UsageError("the checkpoint's arrays do not fit this run's networks and buffer")
-    pad = lambda a, x: (
-        a if a.shape == np.shape(x) else np.concatenate([a, np.zeros((len(x) - len(a), *a.shape[1:]), a.dtype)])
-    )
-    like_x = lambda a, x: jnp.asarray(a) if isinstance(x, jax.Array) else a if isinstance(x, np.ndarray) else a.item()
-    return eqx.combine(
-        jax.tree.unflatten(treedef, [like_x(pad(a, x), x) for a, x in zip(arrays, flat, strict=True)]), static
-    )
+    for a, f in zip(arrays, full, strict=True):
+        f[tuple(map(slice, a.shape))] = a
+    like_x = lambda f, x: jnp.asarray(f) if isinstance(x, jax.Array) else f if isinstance(x, np.ndarray) else f.item()
+    return eqx.combine(jax.tree.unflatten(treedef, list(map(like_x, full, flat))), static)
 
 
 class Run(contextlib.ExitStack):
     """A run folder (config.json, progress.csv, TensorBoard events, checkpoint, models/, videos/), the progress
-    bar, SIGINT/SIGTERM and the NaN guard; what it opens closes when the `with` block ends. train() calls begin,
-    check_finite, save_video, log, end_round and save_model."""
+    bar, SIGINT/SIGTERM and the NaN guard, for train(); what it opens closes when the `with` block ends."""
 
     def __init__(self, args: Args, run_dir=None, saved=None):
         super().__init__()
         self.args, self.saved, self.signum = args, saved, None
-        if saved:  # a resumed run's config.json: the same, or with a larger --total-timesteps
-            save_json(os.path.join(run_dir, "config.json"), asdict(args) | dict(script=SCRIPT))
-        else:
-            run_dir = os.path.join(
-                "runs", f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"
-            )
-            try:
-                os.makedirs(run_dir)
-                save_json(os.path.join(run_dir, "config.json"), asdict(args) | dict(script=SCRIPT))
-            except OSError as e:
-                raise UsageError(f"cannot create run folder {run_dir}: {e.strerror}") from None
-        self.dir, self.path, self.per_round = run_dir, os.path.join(run_dir, CHECKPOINT), steps_per_round(args)
+        name = f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        self.dir = run_dir or os.path.join("runs", name)
+        config = asdict(args) | dict(script=SCRIPT)  # resumed: the same, or with a larger --total-timesteps
+        try:
+            os.makedirs(self.dir, exist_ok=bool(saved))
+            write_atomic(os.path.join(self.dir, "config.json"), lambda f: json.dump(config, f, indent=2), "w")
+        except OSError as e:
+            raise UsageError(f"cannot create run folder {self.dir}: {e.strerror}") from None
+        self.path, self.per_round = os.path.join(self.dir, CHECKPOINT), steps_per_round(args)
         self.ckpt_step = saved["global_step"] if saved else None
         self.step = self.ckpt_step or 0
 
@@ -785,32 +738,20 @@ class Run(contextlib.ExitStack):
         if s:
             os.truncate(csv_path, s["progress_bytes"])  # rows logged after the checkpoint are redone, identically
         if a.track:
-            import wandb  # optional: checked in check_args
-
+            wandb = importlib.import_module("wandb")  # optional: checked in check_args
             name = os.path.basename(self.dir)
-            wandb.init(
-                project=a.wandb_project_name,
-                entity=a.wandb_entity,
-                sync_tensorboard=True,
-                config=asdict(a),
-                name=name,
-                id=name,
-                resume="allow",
-                save_code=True,
-            )
+            kw = dict(project=a.wandb_project_name, entity=a.wandb_entity, sync_tensorboard=True, config=asdict(a))
+            wandb.init(**kw, name=name, id=name, resume="allow", save_code=True)
             self.callback(wandb.finish)
         self.writer = self.enter_context(SummaryWriter(self.dir, purge_step=self.step + 1 if s else None))
         if not s:
             table = "\n".join(f"|{k}|{v}|" for k, v in asdict(a).items())
             self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
         self.csv = self.enter_context(open(csv_path, "a" if s else "w", newline=""))
-        self.columns = s["columns"] if s else None
-        self.rows = csv.DictWriter(self.csv, self.columns) if s else None
-        print(
-            f"{a.env_id}: {total_steps // self.per_round} {ROUND}s x {self.per_round} steps, {a.num_envs} envs, "
-            f"nu={a.nu}, run folder {self.dir}" + (f", resumed at step {self.step}" if s else ""),
-            file=sys.stderr,
-        )
+        self.columns = s["columns"] if s else None  # progress.csv's, once its header is written
+        text = f"{a.env_id}: {total_steps // self.per_round} {ROUND}s x {self.per_round} steps, {a.num_envs} envs"
+        text += f", nu={a.nu}, run folder {self.dir}" + (f", resumed at step {self.step}" if s else "")
+        print(text, file=sys.stderr)
         self.bar = self.enter_context(tqdm(total=total_steps, initial=self.step, disable=not sys.stderr.isatty()))
         for sig in SIGNALS:
             self.callback(signal.signal, sig, signal.signal(sig, self.on_signal))
@@ -820,10 +761,8 @@ class Run(contextlib.ExitStack):
     def on_signal(self, signum, frame):
         """The first SIGINT/SIGTERM stops the run at the end of this round, after a checkpoint; a second at once."""
         if self.signum is not None:
-            print(
-                f"{SCRIPT}: second {signal.Signals(signum).name}: stopped at once; the last checkpoint is kept",
-                file=sys.stderr,
-            )
+            name = signal.Signals(signum).name
+            print(f"{SCRIPT}: second {name}: stopped at once; the last checkpoint is kept", file=sys.stderr)
             os._exit(128 + signum)
         self.signum = signum
 
@@ -834,17 +773,13 @@ class Run(contextlib.ExitStack):
         """A NaN or inf stops the run before its round is logged or checkpointed: the last checkpoint stays good."""
         for name, x in named.items():
             if not all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(eqx.filter(x, eqx.is_array_like))):
-                kept = f"the last good checkpoint is {self.path} (step {self.ckpt_step})" if self.ckpt_step else ""
-                raise Stopped(
-                    f"error: NaN or inf in the {name} {self.at(step)}; stopped, nothing saved from this "
-                    f"{ROUND}; {kept or 'no checkpoint was written'}",
-                    1,
-                )
+                kept = f"the last good checkpoint is {self.path} (step {self.ckpt_step})"
+                msg = f"error: NaN or inf in the {name} {self.at(step)}; stopped, nothing saved from this {ROUND}"
+                raise Stopped(f"{msg}; {kept if self.ckpt_step else 'no checkpoint was written'}", 1)
 
     def save_video(self, frames, step, fps):
         if frames:
-            import imageio  # only --capture-video writes videos
-
+            imageio = importlib.import_module("imageio")  # only --capture-video writes videos
             path = os.path.join(self.dir, "videos", f"eval_{step:09d}.mp4")
             os.makedirs(os.path.dirname(path), exist_ok=True)
             with warnings.catch_warnings():  # ffmpeg starts by fork + exec, which JAX's fork warning cannot tell apart
@@ -860,21 +795,17 @@ class Run(contextlib.ExitStack):
         for k, v in row.items():
             if "/" in k and v != "":
                 self.writer.add_scalar(k, v, row["global_step"])
-        if self.rows is None:
+        if self.columns is None:
             self.columns = list(row)
-            self.rows = csv.DictWriter(self.csv, self.columns)
-            self.rows.writeheader()
-        self.rows.writerow(row)
+            csv.DictWriter(self.csv, self.columns).writeheader()
+        csv.DictWriter(self.csv, self.columns).writerow(row)
         self.csv.flush()
         self.bar.update(row["global_step"] - self.step)
         self.step, shown = row["global_step"], {k: row[k] for k in SHOWN if row.get(k, "") != ""}
         self.bar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in shown.items()} | {"SPS": row["charts/SPS"]})
         if self.bar.disable and any(k.startswith("eval/") and v != "" for k, v in row.items()):
-            text = " ".join(f"{k}={v:.3f}" for k, v in shown.items())
-            print(
-                f"{ROUND} {self.step // self.per_round - 1} step {self.step}: {text} SPS={row['charts/SPS']}",
-                file=sys.stderr,
-            )
+            text = " ".join(f"{k}={v:.3f}" for k, v in shown.items()) + f" SPS={row['charts/SPS']}"
+            print(f"{ROUND} {self.step // self.per_round - 1} step {self.step}: {text}", file=sys.stderr)
 
     def end_round(self, step, epoch, epoch_end, snapshot):
         """Checkpoint every checkpoint-every epochs, at the end and on SIGINT/SIGTERM, which then stops the run.
@@ -883,47 +814,36 @@ class Run(contextlib.ExitStack):
         if self.signum or (every and (last or (epoch_end and (epoch + 1) % every == 0))):
             tree, host, model = snapshot()
             arrays = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))]
-            state = dict(
-                script=SCRIPT,
-                config=asdict(self.args),
-                global_step=step,
-                elapsed=time.time() - self.start,
-                progress_bytes=os.path.getsize(self.csv.name),
-                columns=self.columns,
-                host=host,
-                arrays=arrays,
-            )
+            state = dict(script=SCRIPT, config=asdict(self.args), global_step=step, elapsed=time.time() - self.start)
+            state |= dict(progress_bytes=os.path.getsize(self.csv.name), columns=self.columns, host=host, arrays=arrays)
             write_atomic(self.path, lambda f: pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL))
             self.ckpt_step = step
             if self.args.keep_checkpoints:
-                os.makedirs(os.path.join(self.dir, "models"), exist_ok=True)
-                save_model(os.path.join(self.dir, "models", f"model_{step:09d}.eqx"), model)
+                path = os.path.join(self.dir, "models", f"model_{step:09d}.eqx")
+                os.makedirs(os.path.dirname(path), exist_ok=True)
+                write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
         if self.signum and not last:
-            raise Stopped(
-                f"{signal.Signals(self.signum).name} {self.at(step)}: checkpoint written; resume with: "
-                f"python {SCRIPT} --resume {self.dir}",
-                128 + self.signum,
-            )
+            resume = f"checkpoint written; resume with: python {SCRIPT} --resume {self.dir}"
+            raise Stopped(f"{signal.Signals(self.signum).name} {self.at(step)}: {resume}", 128 + self.signum)
 
     def save_model(self, model):
         """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
         a, path = self.args, os.path.join(self.dir, "model.eqx")
-        save_model(path, model)
-        result = evaluate_model(a.env_id, model, a.seed, a.n_eval_episodes)
-        save_json(path[:-4] + ".json", dict(seed=a.seed, n_eval_episodes=a.n_eval_episodes) | result)
+        write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
+        result = dict(seed=a.seed, n_eval_episodes=a.n_eval_episodes)
+        result |= evaluate_model(a.env_id, model, a.seed, a.n_eval_episodes)
+        write_atomic(path[:-4] + ".json", lambda f: json.dump(result, f, indent=2), "w")
         print(f"model saved to {path}", file=sys.stderr)
 
 
 def read_config(run_dir) -> dict:
     """A run folder's config.json, which must be a run of this script."""
     path = os.path.join(run_dir, "config.json")
-    try:
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):  # missing, not JSON, or not a dict
         with open(path) as f:
             cfg = json.load(f)
         if cfg["script"] == SCRIPT and "env_id" in cfg:
             return cfg
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
     raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
 
 
@@ -931,15 +851,14 @@ def load_run(args: Args, argv):
     """--resume RUN_DIR [--total-timesteps N]: the run's own config.json and checkpoint, all checked before anything
     is touched; a larger --total-timesteps extends the run, finished or not."""
     run_dir, given = args.resume, [a.split("=")[0] for a in argv if a.startswith("--") and not a.startswith("--resume")]
-    if set(given) - {"--total-timesteps"}:
-        bad = next(g for g in given if g != "--total-timesteps")
-        raise UsageError(
-            f"--resume continues a run with its own config.json (--total-timesteps may extend it); drop {bad}"
-        )
+    extend, others = "--total-timesteps" in given, [g for g in given if g != "--total-timesteps"]
+    if others:
+        own = "--resume continues a run with its own config.json (--total-timesteps may extend it)"
+        raise UsageError(f"{own}; drop {others[0]}")
     if not os.path.isdir(run_dir):
         raise UsageError(f"no run folder {run_dir}")
-    cfg, path = read_config(run_dir), os.path.join(run_dir, CHECKPOINT)
-    missing = [f.name for f in fields(Args) if f.name not in cfg]
+    cfg, path, names = read_config(run_dir), os.path.join(run_dir, CHECKPOINT), [f.name for f in fields(Args)]
+    missing = [k for k in names if k not in cfg]
     if missing:
         raise UsageError(f"{run_dir}/config.json has no {missing[0]}: it was written by another version of {SCRIPT}")
     if not os.path.isfile(path):
@@ -952,22 +871,18 @@ def load_run(args: Args, argv):
         raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
     if script != SCRIPT:
         raise UsageError(f"{path} was written by {script}, not {SCRIPT}")
-    k = next((f.name for f in fields(Args) if f.name != "total_timesteps" and theirs.get(f.name) != cfg[f.name]), None)
+    k = next((k for k in names if k != "total_timesteps" and theirs.get(k) != cfg[k]), None)
     if k:
-        raise UsageError(
-            f"{path} is another run's checkpoint: its {k} is {theirs.get(k)!r}, config.json says {cfg[k]!r}"
-        )
-    total = args.total_timesteps if "--total-timesteps" in given else cfg["total_timesteps"]
-    args, step = (
-        check_args(Args(**{f.name: cfg[f.name] for f in fields(Args)} | dict(total_timesteps=total))),
-        saved["global_step"],
-    )
-    if "--total-timesteps" in given and args.total_timesteps // steps_per_round(args) * steps_per_round(args) <= step:
+        why = f"its {k} is {theirs.get(k)!r}, config.json says {cfg[k]!r}"
+        raise UsageError(f"{path} is another run's checkpoint: {why}")
+    total = args.total_timesteps if extend else cfg["total_timesteps"]
+    args = check_args(Args(**{k: cfg[k] for k in names} | dict(total_timesteps=total)))
+    step, end = saved["global_step"], args.total_timesteps // steps_per_round(args) * steps_per_round(args)
+    if step >= end and extend:
         raise UsageError(f"--total-timesteps {total} does not extend {run_dir}, which is at step {step} already")
-    if step >= args.total_timesteps // steps_per_round(args) * steps_per_round(args):
-        raise UsageError(
-            f"{run_dir} has finished ({step} steps); nothing to resume (a larger --total-timesteps extends it)"
-        )
+    if step >= end:
+        done = f"{run_dir} has finished ({step} steps); nothing to resume"
+        raise UsageError(f"{done} (a larger --total-timesteps extends it)")
     return args, run_dir, saved
 
 
@@ -980,12 +895,11 @@ def evaluate_saved(args: Args):
         raise UsageError(f"--n-eval-episodes must be positive, got {n}")
     folder = os.path.dirname(os.path.abspath(path))  # the run folder, or its models/ (--keep-checkpoints)
     cfg = read_config(os.path.dirname(folder) if os.path.basename(folder) == "models" else folder)
-    try:  # the evaluation written at save time (model.json), if it used the same seed and episodes
+    saved = {}  # the evaluation written at save time (model.json), if it used the same seed and episodes
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
         with open(path[:-4] + ".json") as f:
-            saved = json.load(f)
-        saved = saved if (saved["seed"], saved["n_eval_episodes"]) == (args.seed, n) else {}
-    except (OSError, ValueError, KeyError, TypeError):
-        saved = {}
+            record = json.load(f)
+        saved = record if (record["seed"], record["n_eval_episodes"]) == (args.seed, n) else {}
     env_id = resolve_env_id(cfg["env_id"])
     try:
         model = eqx.tree_deserialise_leaves(path, model_like(env_id))
@@ -1001,17 +915,14 @@ def main():
     args = tyro.cli(Args)
     try:
         if args.eval_model:
-            evaluate_saved(args)
-            return
+            return evaluate_saved(args)
         args, run_dir, saved = load_run(args, sys.argv[1:]) if args.resume else (check_args(args), None, None)
         with Run(args, run_dir, saved) as run:
             train(args, run)
-    except UsageError as e:
-        print(f"{SCRIPT}: error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except Stopped as e:
-        print(f"{SCRIPT}: {e}", file=sys.stderr)
-        sys.exit(e.code)
+    except (UsageError, Stopped) as e:
+        msg, code = (f"error: {e}", 2) if isinstance(e, UsageError) else e.args
+        print(f"{SCRIPT}: {msg}", file=sys.stderr)
+        sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -111,7 +111,7 @@ EXPERIMENTS = {
             "full": Budget(
                 (1, 2, 3, 4, 5),
                 {"--env-id": "FetchReach-v4", "--total-timesteps": 1_250_000},
-                "thesis: 50 epochs of 10 cycles x 50 episodes, batch 256, 5 seeds",
+                "thesis: 50 epochs of 10 cycles x 50 episodes, batch 256 on each of 4 workers (1024), 5 seeds",
             ),
         },
     ),
@@ -167,7 +167,7 @@ EXPERIMENTS = {
         },
     ),
     "fig12": Experiment(
-        title="Fig. 12b / 11b: hindsight PPGI on FetchPush-v4, nu=0.8 against nu=1 (batch 1024)",
+        title="Fig. 12b / 11b: hindsight PPGI on FetchPush-v4, nu=0.8 against nu=1 (batch 1024 x 4 workers)",
         env_id="FetchPush-v4",
         metric="eval/success_rate",
         threshold=0.5,
@@ -175,17 +175,17 @@ EXPERIMENTS = {
             "nu=0.8": ("ppgi_her.py", {"--nu": 0.8, **_SNAPSHOTS}),  # its seed 1 is fig10's run
             "nu=1": ("ppgi_her.py", {"--nu": 1.0}),
         },
-        panels={"Fig. 12b / 11b: FetchPush-v4, batch 1024": ["nu=0.8", "nu=1"]},
+        panels={"Fig. 12b / 11b: FetchPush-v4, batch 4096": ["nu=0.8", "nu=1"]},
         budgets={
             "small": Budget(
                 (1, 2),
-                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000, "--batch-size": 1024, **_FETCH_SMALL},
+                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000, "--batch-size": 4096, **_FETCH_SMALL},
                 "10 episodes x 4 cycles per epoch, 40k steps (thesis: 1000 epochs of 40k), 2 seeds",
             ),
             "full": Budget(
                 (1, 2, 3),
-                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000_000, "--batch-size": 1024},
-                "thesis: 1000 epochs of 16 cycles x 50 episodes, batch 1024, 3 seeds",
+                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000_000, "--batch-size": 4096},
+                "thesis: 1000 epochs of 16 cycles x 50 episodes, batch 1024 on each of 4 workers, 3 seeds",
             ),
         },
     ),
@@ -218,8 +218,8 @@ EXPERIMENTS = {
     ),
     # Fig. 10: saved FetchPush policies at points of one run, drawn by benchmarks/gripper_paths.py. At the small
     # budget it is fig12's nu=0.8 seed 1 (the same command: one run serves both). At the full budget the
-    # thesis' Fig. 10 setting (Sec. 6.3.2: nu = 1 as Fig. 9, std 0.6, batch 256) for 1600 cycles, with an epoch
-    # of 100 cycles so that snapshots fall after 1400, 1500 and 1600 updates (cycles).
+    # thesis' Fig. 10 setting (Sec. 6.3.2: nu = 1 as Fig. 9, std 0.6, batch 256 per worker) for 1600 cycles, with
+    # an epoch of 100 cycles so that snapshots fall after 1400, 1500 and 1600 updates (cycles).
     "fig10": Experiment(
         title="Fig. 10: FetchPush-v4 policies at points of training (models for gripper_paths.py)",
         env_id="FetchPush-v4",
@@ -230,7 +230,7 @@ EXPERIMENTS = {
                 "full": {
                     "--nu": 1.0,
                     "--policy-std": 0.6,
-                    "--batch-size": 256,
+                    "--batch-size": 1024,
                     "--cycles-per-epoch": 100,
                     "--checkpoint-every": 1,
                 }
@@ -240,13 +240,13 @@ EXPERIMENTS = {
         budgets={
             "small": Budget(
                 (1,),
-                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000, "--batch-size": 1024, **_FETCH_SMALL},
+                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000, "--batch-size": 4096, **_FETCH_SMALL},
                 "fig12 small's nu=0.8 seed 1, snapshots every 10k steps (20 updates)",
             ),
             "full": Budget(
                 (1,),
                 {"--env-id": "FetchPush-v4", "--total-timesteps": 4_000_000},
-                "nu=1, std 0.6, batch 256, 1600 cycles of 2500 steps, snapshots every 100 cycles; draw 1400/1500/1600",
+                "nu=1, std 0.6, batch 256 x 4 workers, 1600 cycles of 2500 steps, snapshots every 100 cycles",
             ),
         },
     ),

@@ -1,9 +1,10 @@
 """Learning on real envs, with thresholds and budgets measured on this project's 2-core machines (README).
 
-FetchReach-v4, hindsight PPGI nu = 0.4, 10 episodes per cycle, seeds 1/2/3 first passed eval success 0.9 at
-54k / 84k / 68k steps: the budget is 120k. InvertedPendulum-v5 at nu = 0.2, evaluated every 20k steps:
-ppgi.py seeds 1/2/3 first reached an eval return of 1000 at 80k / 100k / 80k steps; ppgi_cv.py (the CV hurts,
-as in the thesis' Fig. 6) first passed 50 at 60k / 60k / 40k and peaked at 108 / 241 / 95 within 120k.
+FetchReach-v4, hindsight PPGI at nu = 1 (the DDPG variant, HER on), 2 episodes per cycle, 5 cycles per epoch, the
+default batch 1024: seeds 1 / 3 first passed eval success 0.9 at 9.5k / 7k steps (seed 2 not within 10k); the test
+runs seed 1 for 15k. InvertedPendulum-v5 at nu = 0.2, the default 1000 critic steps of batch 256, evaluated every
+20k steps: ppgi.py seeds 1 / 2 / 3 first reached an eval return of 1000 at 60k steps each; ppgi_cv.py (the control
+variate hurts, as in the thesis' Fig. 6) first passed 50 at 40k / 60k / 40k. The tests run seed 1 for 100k.
 """
 
 import csv
@@ -23,31 +24,14 @@ def first_step_reaching(rows, column, threshold):
 
 
 def test_hindsight_ppgi_solves_fetch_reach(tmp_path):
+    args = ["--env-id", "FetchReach-v4", "--nu", "1.0", "--seed", "1", "--episodes-per-cycle", "2"]
     p = run_script(
-        "ppgi_her.py",
-        [
-            "--env-id",
-            "FetchReach-v4",
-            "--nu",
-            "0.4",
-            "--her",
-            "--seed",
-            "1",
-            "--episodes-per-cycle",
-            "10",
-            "--cycles-per-epoch",
-            "4",
-            "--total-timesteps",
-            "120000",
-        ],
-        tmp_path,
-        timeout=1800,
+        "ppgi_her.py", [*args, "--cycles-per-epoch", "5", "--total-timesteps", "15000"], tmp_path, timeout=900
     )
     assert p.returncode == 0, p.stderr
     rows = progress(tmp_path)
     step = first_step_reaching(rows, "eval/success_rate", 0.9)
     assert step is not None, [r["eval/success_rate"] for r in rows if r["eval/success_rate"]]
-    assert step <= 120000
 
 
 @pytest.mark.parametrize("script,threshold", [("ppgi.py", 900), ("ppgi_cv.py", 50)])
@@ -63,7 +47,7 @@ def test_ppgi_learns_inverted_pendulum(tmp_path, script, threshold):
             "--seed",
             "1",
             "--total-timesteps",
-            "120000",
+            "100000",
             "--eval-every",
             "5",
         ],

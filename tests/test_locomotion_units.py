@@ -216,7 +216,7 @@ def test_advantages_cut_the_epoch_as_a_truncation():
     z = np.zeros((S, N), np.float32)
     term = z.copy()
     term[2, 0] = 1
-    d = ppgi.Rollout(f(OD), f(AD), f(AD), f(), f(OD), term, term.copy())
+    d = ppgi.Rollout(f(OD), f(AD), f(), f(OD), term, term.copy())
     _, ret = ppgi.advantages(value, d, 0.9, 0.95)
     ret = np.asarray(ret).reshape(S, N)
     last_v = np.asarray(value(jnp.asarray(d.next_obs[-1])))

@@ -9,6 +9,7 @@ import importlib.util
 import json
 import os
 import pickle
+import re
 import shutil
 import signal
 import subprocess
@@ -182,15 +183,16 @@ def test_nan_in_an_observation_stops_the_run_naming_it_and_keeps_the_last_good_c
     assert pickle.load(open(tmp_path / run_dir / "checkpoint.ckpt", "rb"))["global_step"] == 400
 
 
-@pytest.mark.parametrize(
-    "script,what", [("ppgi_her.py", "losses/qf_loss"), ("ppgi.py", "losses/qf_loss"), ("ppgi_cv.py", "losses/qf_loss")]
-)
-def test_a_diverging_critic_stops_the_run_with_one_line(run, tmp_path, script, what):
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_diverging_critic_stops_the_run_with_one_line(run, tmp_path, script):
     p = run(script, *TINY[script], "--critic-lr", "1e30")  # Adam moves every weight by ~1e30: inf at once
     assert p.returncode == 1
     last = p.stderr.strip().splitlines()[-1]
-    assert last.startswith(f"{script}: error: NaN or inf in the {what} at step ") and last.endswith(
-        "no checkpoint was written"
+    # the first of the critic's logged quantities to overflow: its loss, or the targets it is fitted to
+    assert re.fullmatch(
+        rf"{script}: error: NaN or inf in the losses/(qf_loss|q_target_mean|q_target_max) at step "
+        r"\d+ \((epoch|cycle) \d+\); stopped, nothing saved from this (epoch|cycle); no checkpoint was written",
+        last,
     ), p.stderr
     assert not os.path.exists(os.path.join(only_run(tmp_path), "checkpoint.ckpt"))
 
@@ -362,8 +364,8 @@ def test_bad_resume_gets_one_line_and_loses_nothing(stopped, cli, tmp_path, scri
         shutil.copytree(stopped[other], work)
     elif case == "otherckpt":
         shutil.copy(os.path.join(stopped[other], "checkpoint.ckpt"), ckpt)
-    elif case == "shorter":
-        args += ["--total-timesteps", "100"]
+    elif case == "shorter":  # one round: the run is past it
+        args += ["--total-timesteps", "100" if script == "ppgi_her.py" else "200"]
     elif case == "otherconfig":
         cfg = json.load(open(work / "config.json"))
         cfg["seed"] = 7
