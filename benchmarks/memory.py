@@ -1,4 +1,4 @@
-"""The replay buffer's memory and the cost of checkpointing it when full (issue 6).
+"""The replay buffer's memory and the cost of checkpointing it when full.
 
 For each script, a buffer of --buffer-size transitions is allocated as the script allocates it, filled with
 random data (so every page is touched), and written as a checkpoint as the script writes one; we report
