@@ -1,0 +1,83 @@
+"""Several runs of one configuration (seeds) side by side: eval success against env steps and minutes, and a
+Markdown table of when each first reached 0.5 and 0.9, its final success and the least success after 0.9.
+
+    python benchmarks/plot_seeds.py benchmarks/results/<name>.png runs/*/progress.csv [--copy-csv-to DIR]
+"""
+
+import argparse
+import csv
+import os
+import shutil
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def evals(path, metric):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    seed = None
+    config = os.path.join(os.path.dirname(path), "config.json")
+    if os.path.exists(config):
+        import json  # noqa: PLC0415
+
+        seed = json.load(open(config)).get("seed")
+    return seed, [(int(r["global_step"]), float(r["wall_time"]) / 60, float(r[metric])) for r in rows if r[metric]]
+
+
+def first(points, threshold):
+    return next(((s, m) for s, m, v in points if v >= threshold), None)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("png")
+    p.add_argument("progress", nargs="+", help="progress.csv of each run")
+    p.add_argument("--metric", default="eval/success_rate")
+    p.add_argument("--title", default="")
+    p.add_argument("--copy-csv-to", help="copy each progress.csv here as seed<N>.csv (committed beside the figure)")
+    a = p.parse_args(argv)
+    runs = []
+    for path in a.progress:
+        try:
+            runs.append((path, *evals(path, a.metric)))
+        except (OSError, KeyError, ValueError) as e:
+            print(f"plot_seeds.py: error: cannot read {a.metric} from {path}: {e}", file=sys.stderr)
+            return 2
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    print("| seed | steps (min) to 0.5 | steps (min) to 0.9 | final | least after first 0.9 | last step (min) |")
+    print("|---|---|---|---|---|---|")
+    for path, seed, pts in runs:
+        if not pts:
+            print(f"| {seed} | no evaluation yet | | | | |")
+            continue
+        label = f"seed {seed}" if seed is not None else path
+        axes[0].plot([s for s, _, _ in pts], [v for _, _, v in pts], "o-", ms=2, label=label)
+        axes[1].plot([m for _, m, _ in pts], [v for _, _, v in pts], "o-", ms=2, label=label)
+        cells = []
+        for threshold in (0.5, 0.9):
+            hit = first(pts, threshold)
+            cells.append(f"{hit[0]:,} ({hit[1]:.1f})" if hit else "-")
+        hit = first(pts, 0.9)
+        after = f"{min(v for s, _, v in pts if s >= hit[0]):.1f}" if hit else "-"
+        last = f"{pts[-1][0]:,} ({pts[-1][1]:.1f})"
+        print(f"| {seed} | {cells[0]} | {cells[1]} | {pts[-1][2]:.1f} | {after} | {last} |")
+        if a.copy_csv_to:
+            os.makedirs(a.copy_csv_to, exist_ok=True)
+            shutil.copy(path, os.path.join(a.copy_csv_to, f"seed{seed}.csv"))
+    for ax, xlabel in zip(axes, ("env steps", "minutes (wall clock)"), strict=True):
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(a.metric)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(a.title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(a.png, dpi=110)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
