@@ -26,50 +26,10 @@ os.environ.update(
 NO_CACHE = {"JAX_ENABLE_COMPILATION_CACHE": "false"}
 
 TINY = {  # a few seconds of training per run, every phase exercised
-    "ppgi_her.py": [
-        "--env-id",
-        "FetchPush-v4",
-        "--total-timesteps",
-        "300",
-        "--episodes-per-cycle",
-        "2",
-        "--num-envs",
-        "2",
-        "--cycles-per-epoch",
-        "2",
-        "--critic-iters",
-        "3",
-        "--pi-iters",
-        "3",
-        "--v-iters",
-        "3",
-        "--batch-size",
-        "32",
-        "--n-eval-episodes",
-        "2",
-    ],
-    "ppgi.py": [
-        "--env-id",
-        "Hopper-v5",
-        "--total-timesteps",
-        "600",
-        "--steps-per-epoch",
-        "200",
-        "--num-envs",
-        "2",
-        "--critic-iters",
-        "20",
-        "--pi-iters",
-        "3",
-        "--v-iters",
-        "3",
-        "--policy-batch-size",
-        "64",
-        "--n-eval-episodes",
-        "1",
-        "--eval-every",
-        "2",
-    ],
+    "ppgi_her.py": """--env-id FetchPush-v4 --total-timesteps 300 --episodes-per-cycle 2 --num-envs 2
+        --cycles-per-epoch 2 --critic-iters 3 --pi-iters 3 --v-iters 3 --batch-size 32 --n-eval-episodes 2""".split(),
+    "ppgi.py": """--env-id Hopper-v5 --total-timesteps 600 --steps-per-epoch 200 --num-envs 2 --critic-iters 20
+        --pi-iters 3 --v-iters 3 --policy-batch-size 64 --n-eval-episodes 1 --eval-every 2""".split(),
 }
 TINY["ppgi_cv.py"] = TINY["ppgi.py"]
 

@@ -8,27 +8,9 @@ import re
 
 import pytest
 from conftest import NO_CACHE, assert_one_line_error, assert_refused_by_the_parser, assert_runs_copied_alone
+from conftest import TINY as CONFTEST_TINY
 
-TINY = [
-    "--total-timesteps",
-    "300",
-    "--episodes-per-cycle",
-    "2",
-    "--num-envs",
-    "2",
-    "--cycles-per-epoch",
-    "2",
-    "--critic-iters",
-    "3",
-    "--pi-iters",
-    "3",
-    "--v-iters",
-    "3",
-    "--batch-size",
-    "32",
-    "--n-eval-episodes",
-    "2",
-]
+TINY = CONFTEST_TINY["ppgi_her.py"][2:]  # the tiny run without its --env-id
 
 
 def only_run_dir(cwd):

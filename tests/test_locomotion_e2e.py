@@ -8,6 +8,7 @@ import re
 
 import pytest
 from conftest import NO_CACHE, assert_one_line_error, assert_refused_by_the_parser, assert_runs_copied_alone
+from conftest import TINY as CONFTEST_TINY
 
 TASKS = [
     "HalfCheetah-v5",
@@ -18,26 +19,7 @@ TASKS = [
     "InvertedPendulum-v5",
     "InvertedDoublePendulum-v5",
 ]
-TINY = [
-    "--total-timesteps",
-    "600",
-    "--steps-per-epoch",
-    "200",
-    "--num-envs",
-    "2",
-    "--critic-iters",
-    "20",
-    "--pi-iters",
-    "3",
-    "--v-iters",
-    "3",
-    "--policy-batch-size",
-    "64",
-    "--n-eval-episodes",
-    "1",
-    "--eval-every",
-    "2",
-]
+TINY = CONFTEST_TINY["ppgi.py"][2:]  # the tiny run without its --env-id
 
 
 def only_run_dir(cwd):
