@@ -1,5 +1,6 @@
 """Several runs of one configuration (seeds) side by side: eval success against env steps and minutes, and a
-Markdown table of when each first reached 0.5 and 0.9, its final success and the least success after 0.9.
+Markdown table of when each first reached 0.5 and 0.9, its final success, the least success after 0.9 and
+the evaluation from which it stays >= 0.8.
 
     python benchmarks/plot_seeds.py benchmarks/results/<name>.png runs/*/progress.csv [--copy-csv-to DIR]
 """
@@ -7,6 +8,7 @@ Markdown table of when each first reached 0.5 and 0.9, its final success and the
 import argparse
 import csv
 import os
+import re
 import shutil
 import sys
 
@@ -25,11 +27,21 @@ def evals(path, metric):
         import json  # noqa: PLC0415
 
         seed = json.load(open(config)).get("seed")
+    elif re.fullmatch(r"seed\d+\.csv", os.path.basename(path)):  # a copy made by --copy-csv-to
+        seed = int(os.path.basename(path)[4:-4])
     return seed, [(int(r["global_step"]), float(r["wall_time"]) / 60, float(r[metric])) for r in rows if r[metric]]
 
 
 def first(points, threshold):
     return next(((s, m) for s, m, v in points if v >= threshold), None)
+
+
+def holds_from(points, threshold):
+    """The first evaluation from which every later one is >= threshold (None if the last one is below)."""
+    i = len(points)
+    while i and points[i - 1][2] >= threshold:
+        i -= 1
+    return points[i][:2] if i < len(points) else None
 
 
 def main(argv=None):
@@ -48,11 +60,12 @@ def main(argv=None):
             print(f"plot_seeds.py: error: cannot read {a.metric} from {path}: {e}", file=sys.stderr)
             return 2
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
-    print("| seed | steps (min) to 0.5 | steps (min) to 0.9 | final | least after first 0.9 | last step (min) |")
-    print("|---|---|---|---|---|---|")
+    head = ["seed", "steps (min) to 0.5", "steps (min) to 0.9", "final", "least after first 0.9"]
+    print("| " + " | ".join(head + [">= 0.8 from (min) on", "last step (min)"]) + " |")
+    print("|---|---|---|---|---|---|---|")
     for path, seed, pts in runs:
         if not pts:
-            print(f"| {seed} | no evaluation yet | | | | |")
+            print(f"| {seed} | no evaluation yet | | | | | |")
             continue
         label = f"seed {seed}" if seed is not None else path
         axes[0].plot([s for s, _, _ in pts], [v for _, _, v in pts], "o-", ms=2, label=label)
@@ -62,9 +75,11 @@ def main(argv=None):
             hit = first(pts, threshold)
             cells.append(f"{hit[0]:,} ({hit[1]:.1f})" if hit else "-")
         hit = first(pts, 0.9)
-        after = f"{min(v for s, _, v in pts if s >= hit[0]):.1f}" if hit else "-"
+        after = f"{min(v for s, _, v in pts if s >= hit[0]):.2f}" if hit else "-"
+        hold = holds_from(pts, 0.8)
+        hold = f"{hold[0]:,} ({hold[1]:.1f})" if hold else "-"
         last = f"{pts[-1][0]:,} ({pts[-1][1]:.1f})"
-        print(f"| {seed} | {cells[0]} | {cells[1]} | {pts[-1][2]:.1f} | {after} | {last} |")
+        print(f"| {seed} | {cells[0]} | {cells[1]} | {pts[-1][2]:.2f} | {after} | {hold} | {last} |")
         if a.copy_csv_to:
             os.makedirs(a.copy_csv_to, exist_ok=True)
             shutil.copy(path, os.path.join(a.copy_csv_to, f"seed{seed}.csv"))
