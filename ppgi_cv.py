@@ -1,19 +1,14 @@
 """PPGI with the control variate on MuJoCo locomotion (thesis Sec. 5.2, Algorithm 2 with useCV, Eq. 35, 37).
 
-Each epoch the Gaussian policy collects 4000 steps (D), stores them in a replay buffer B, an off-policy critic
-Q_w is fitted on B DDPG-style (one critic step per env step), and the policy follows
+Each epoch the Gaussian policy collects 4000 steps (D) into a replay buffer B, an off-policy critic Q_w is fitted
+on B DDPG-style, and the policy follows
 
     (1 - nu) * PPO-clip(A_hat - A_w)  +  1 * mean_j Q_w(s_j, mu_theta(s_j))              (Eq. 35)
 
 with the control variate A_w(s, a) = Q_w(s, a) - E_e[Q_w(s, mu(s) + e sigma)] (Eq. 37): the critic's estimate
 of the advantage is taken out of the PPO signal and added back, analytically in the mean, by the Q term.
 
-The file, top to bottom: Args; the env; the networks; rollouts (Alg. 2 line 8) and evaluation; the replay
-buffer (line 9); the updates in Alg. 2's order: critic (lines 10-11), advantages (12), learning signals (13-19),
-policy (20-21), V (22); train(). Below the fence line: the run plumbing (run folder, logs, checkpoints,
-signals, input checks, --eval-model), the same in all three scripts.
-
-Usage: python ppgi_cv.py --env-id Ant-v5
+Sections in Alg. 2's order, train() last, run plumbing below the fence. Usage: python ppgi_cv.py --env-id Ant-v5
 """
 
 import atexit
@@ -53,8 +48,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (envs, sampling and network initialisation)"""
     env_id: str = "HalfCheetah-v5"
-    """a flat-observation MuJoCo task: HalfCheetah, Ant, Hopper, Walker2d, Reacher, InvertedPendulum,
-    InvertedDoublePendulum (older versions run as -v5)"""
+    """a flat-observation MuJoCo task: HalfCheetah, Ant, Hopper, Walker2d, Reacher, Inverted(Double)Pendulum, as -v5"""
     total_timesteps: int = 1_000_000
     """total environment steps of training (whole epochs: rounded down to a multiple of steps-per-epoch)"""
     num_envs: int | None = None
@@ -100,8 +94,7 @@ class Args:
     buffer_size: int = 1_000_000
     """replay buffer capacity in transitions"""
     critic_iters: int = 1000
-    """critic minibatch steps per epoch: the thesis' 4-CPU runs of its MuJoCo code split train_qf_iters = 4000 over 4
-    MPI workers, 1000 steps each, gradients averaged (App. A.3); its 1-CPU default is 4000 steps of batch 64"""
+    """critic minibatch steps per epoch: the thesis' 4000 split over 4 MPI workers, gradients averaged (App. A.3)"""
     batch_size: int = 256
     """off-policy batch N of each critic step: 4 workers x 64, the single-learner equivalent of those runs"""
     policy_batch_size: int = 4000
@@ -143,8 +136,7 @@ steps_per_round = lambda args: args.steps_per_epoch
 
 def resolve_args(args: Args) -> Args:
     """The env id that runs, the number of envs and the checks that need them."""
-    env_id = resolve_env_id(args.env_id)
-    S = args.steps_per_epoch
+    env_id, S = resolve_env_id(args.env_id), args.steps_per_epoch
     num_envs = args.num_envs or max(d for d in range(1, min(S, os.cpu_count() or 1) + 1) if S % d == 0)
     for bad, msg in [
         (S % num_envs, f"--steps-per-epoch ({S}) must be a multiple of --num-envs ({num_envs})"),
@@ -157,16 +149,12 @@ def resolve_args(args: Args) -> Args:
 
 
 # ---------------------------------------------------------------- the env
-LOCOMOTION_TASKS = ("HalfCheetah", "Ant", "Hopper", "Walker2d", "Reacher", "InvertedPendulum", "InvertedDoublePendulum")
-
-
 def resolve_env_id(env_id: str) -> str:
     """Map older versions of the thesis' tasks to -v5 (v2/v3 need mujoco-py, which does not install)."""
-    m = re.fullmatch(r"(\w+)-v(\d+)", env_id)
-    if m and m.group(1) in LOCOMOTION_TASKS and int(m.group(2)) < 5:
-        new = f"{m.group(1)}-v5"
-        print(f"notice: {env_id} runs as {new} (the maintained MuJoCo-bindings version)", file=sys.stderr)
-        env_id = new
+    m = re.fullmatch(r"(HalfCheetah|Ant|Hopper|Walker2d|Reacher|Inverted(?:Double)?Pendulum)-v(\d+)", env_id)
+    if m and int(m.group(2)) < 5:
+        print(f"notice: {env_id} runs as {m.group(1)}-v5 (the maintained MuJoCo-bindings version)", file=sys.stderr)
+        env_id = f"{m.group(1)}-v5"
     if env_id.startswith(("Fetch", "HandManipulate", "HandReach")):
         raise UsageError(f"{env_id} is a goal task; use ppgi_her.py for goal tasks (hindsight PPGI)")
     module = env_id.split(":")[0] + ":" if ":" in env_id else ""  # gymnasium's "module:Env-v0": your own env
@@ -177,12 +165,11 @@ def resolve_env_id(env_id: str) -> str:
         raise UsageError(f"unknown env id {env_id!r}: {e}") from None
     except ImportError as e:
         raise UsageError(f"cannot import the module of {env_id!r}: {e}") from None
-    flat = isinstance(env.observation_space, gym.spaces.Box) and len(env.observation_space.shape) == 1
-    continuous = isinstance(env.action_space, gym.spaces.Box)
-    env.close()
-    if isinstance(env.observation_space, gym.spaces.Dict):
+    env.close()  # its spaces stay readable
+    space, box = env.observation_space, gym.spaces.Box
+    if isinstance(space, gym.spaces.Dict):
         raise UsageError(f"{env_id} has dict (goal) observations; use ppgi_her.py for goal tasks")
-    if not (flat and continuous):
+    if not (isinstance(space, box) and len(space.shape) == 1 and isinstance(env.action_space, box)):
         raise UsageError(f"{env_id} needs a flat Box observation and a Box action space")
     return module + spec.id  # the module stays: a resumed run or --eval-model imports it again
 
@@ -212,32 +199,21 @@ class Actor(eqx.Module):
 
 
 class Critic(eqx.Module):
-    """Off-policy critic Q_w(s, a): 100x100 ReLU."""
+    """Off-policy critic Q_w(s, a): 100x100 ReLU; as Critic(in_dim, 0, key, 64, tanh), the on-policy V_u(s)."""
 
     net: eqx.nn.MLP
 
-    def __init__(self, in_dim, act_dim, key):
-        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", 100, 2, activation=jax.nn.relu, key=key)
+    def __init__(self, in_dim, act_dim, key, width=100, activation=jax.nn.relu):
+        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", width, 2, activation=activation, key=key)
 
-    def __call__(self, x, a):
-        return jax.vmap(self.net)(jnp.concatenate([x, a], -1))
-
-
-class Value(eqx.Module):
-    """On-policy critic V_u(s): 64x64 tanh."""
-
-    net: eqx.nn.MLP
-
-    def __init__(self, in_dim, key):
-        self.net = eqx.nn.MLP(in_dim, "scalar", 64, 2, activation=jax.nn.tanh, key=key)
-
-    def __call__(self, x):
-        return jax.vmap(self.net)(x)
+    def __call__(self, x, *a):
+        return jax.vmap(self.net)(jnp.concatenate([x, *a], -1))
 
 
 def build_models(obs_dim, act_dim, policy_std, key):
     ka, kc, kv = jax.random.split(key, 3)
-    return Actor(obs_dim, act_dim, policy_std, ka), Critic(obs_dim, act_dim, kc), Value(obs_dim, kv)
+    actor, value = Actor(obs_dim, act_dim, policy_std, ka), Critic(obs_dim, 0, kv, 64, jax.nn.tanh)
+    return actor, Critic(obs_dim, act_dim, kc), value
 
 
 # ---------------------------------------------------------------- rollouts (Alg. 2 line 8) and evaluation
@@ -253,31 +229,28 @@ class Rollout(NamedTuple):
 
 
 def collect(envs, policy, obs, S, ep_ret, ep_len):
-    """S vector steps from `obs`. The envs reset in the same step an episode ends (SAME_STEP autoreset), so no
-    stored transition crosses a reset. Returns D, the next obs and the (return, length) of finished episodes;
-    ep_ret / ep_len carry the running episodes across epochs."""
+    """S vector steps from `obs`; SAME_STEP autoreset: no stored transition crosses a reset. Returns D, the next obs
+    and the (return, length) of finished episodes; ep_ret / ep_len carry the running episodes across epochs."""
     n, obs_dim = obs.shape
     act_dim, low, high = envs.single_action_space.shape[0], envs.single_action_space.low, envs.single_action_space.high
     f32 = lambda *shape: np.zeros((S, n, *shape), np.float32)
     d, finished = Rollout(f32(obs_dim), f32(act_dim), f32(), f32(obs_dim), f32(), f32()), []
     for t in range(S):
+        obs = obs.astype(np.float32)  # float64 -> float32 at the boundary
         d.obs[t], d.action[t] = obs, policy(obs)
         obs, rew, term, trunc, info = envs.step(np.clip(d.action[t], low, high))
-        obs = obs.astype(np.float32)  # float64 -> float32 at the boundary
-        d.reward[t], d.terminated[t], d.done[t] = rew, term, term | trunc
-        d.next_obs[t] = obs
+        d.reward[t], d.terminated[t], d.done[t], d.next_obs[t] = rew, term, term | trunc, obs
         ep_ret += rew
         ep_len += 1
         for i in np.flatnonzero(term | trunc):
             d.next_obs[t, i] = info["final_obs"][i]
             finished.append((float(ep_ret[i]), int(ep_len[i])))
             ep_ret[i], ep_len[i] = 0.0, 0
-    return d, obs, finished
+    return d, obs.astype(np.float32), finished
 
 
 def host_mean(actor):
-    """The mean network's forward in numpy, for acting on the host. One call per vector step costs about
-    20 us against 150-300 us for a jitted call (measured on 2 cores); the envs wait for it at every step."""
+    """The mean network's forward in numpy, for acting on the host: ~20 us a call against 150-300 us jitted."""
     layers = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in actor.mean.layers]
 
     def mean(x):
@@ -292,38 +265,32 @@ def host_mean(actor):
 def make_policy(actor, rng, deterministic=False):
     """Behaviour policy on the host: one mean forward per vector step for all envs, the noise from numpy."""
     mean, std = host_mean(actor), np.exp(np.asarray(actor.log_std))
-
-    def policy(obs):
-        mu = mean(obs)
-        return mu if deterministic else mu + std * rng.standard_normal(mu.shape).astype(np.float32)
-
-    return policy
+    if deterministic:
+        return mean
+    return lambda obs: mean(obs) + std * rng.standard_normal((len(obs), len(std))).astype(np.float32)
 
 
 def evaluate(env, actor, n_episodes, frames=None):
     """Mean return and length of n episodes of the deterministic mean action; `frames` gets the first one's frames."""
-    policy, returns, lengths = make_policy(actor, None, deterministic=True), [], []
-    low, high = env.action_space.low, env.action_space.high
+    mean, episodes, low, high = host_mean(actor), [], env.action_space.low, env.action_space.high
     for i in range(n_episodes):
         o, _ = env.reset()
         done, ret, length = False, 0.0, 0
         while not done:
             if frames is not None and i == 0:
                 frames.append(env.render())
-            o, r, term, trunc, _ = env.step(np.clip(policy(o[None].astype(np.float32))[0], low, high))
+            o, r, term, trunc, _ = env.step(np.clip(mean(o[None].astype(np.float32))[0], low, high))
             done, ret, length = term or trunc, ret + float(r), length + 1
-        returns.append(ret)
-        lengths.append(length)
+        episodes.append((ret, length))
+    returns, lengths = zip(*episodes)
     return dict(episodic_return=float(np.mean(returns)), episodic_length=float(np.mean(lengths)))
 
 
 def model_like(env_id):
     """What --save-model writes: policy and critic, shaped for env_id (to load a saved model into)."""
-    env = make_env(env_id)()
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    actor, critic, _ = build_models(obs_dim, act_dim, 1.0, jax.random.PRNGKey(0))
-    env.close()
-    return actor, critic
+    with make_env(env_id)() as env:
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    return build_models(obs_dim, act_dim, 1.0, jax.random.PRNGKey(0))[:2]
 
 
 def evaluate_model(env_id, model, seed, n_episodes):
@@ -369,9 +336,8 @@ def filled(buf: Buffer) -> Buffer:
 
 def sample_indices(key, buf: Buffer, n, recent=False):
     """eta = random: n indices uniform over the filled part of B; eta = recent: the newest n transitions."""
-    capacity = buf.data.reward.shape[0]
     if recent:
-        return (buf.ptr - jnp.minimum(n, buf.size) + jnp.arange(n) % jnp.minimum(n, buf.size)) % capacity
+        return (buf.ptr - jnp.minimum(n, buf.size) + jnp.arange(n) % jnp.minimum(n, buf.size)) % len(buf.data.reward)
     return jax.random.randint(key, (n,), 0, buf.size)
 
 
@@ -426,10 +392,8 @@ def advantages(value, d, gamma, lam):
     """GAE over D (time-major [S, N] per env; the epoch's last step bootstraps as a truncation), with the
     advantages normalised over the batch. Returns flat [S*N] advantages and returns-to-go."""
     S, N = d.reward.shape
-    v = value(d.obs.reshape(S * N, -1)).reshape(S, N)
-    nv = value(d.next_obs.reshape(S * N, -1)).reshape(S, N)
-    dones = d.done.at[-1].set(1.0)  # the batch ends mid-episode: bootstrap there with V(s')
-    adv, ret = gae(d.reward, v, nv, d.terminated, dones, gamma, lam)
+    v, nv = (value(x.reshape(S * N, -1)).reshape(S, N) for x in (d.obs, d.next_obs))
+    adv, ret = gae(d.reward, v, nv, d.terminated, d.done.at[-1].set(1.0), gamma, lam)  # the epoch ends as a truncation
     return ((adv - adv.mean()) / (adv.std() + 1e-8)).reshape(-1), ret.reshape(-1)
 
 
@@ -524,7 +488,7 @@ class Learner(NamedTuple):
     actor: Actor
     critic: Critic
     critic_target: Critic
-    value: Value
+    value: Critic
     actor_opt: optax.OptState
     critic_opt: optax.OptState
     value_opt: optax.OptState
@@ -546,7 +510,6 @@ def train(args: Args, run):
     S, num_epochs = args.steps_per_epoch // args.num_envs, args.total_timesteps // args.steps_per_epoch
     # SAME_STEP autoreset: the final obs of an episode comes in info["final_obs"]. The env processes fork first.
     envs, obs = make_vector_env(args.env_id, args.num_envs, args.seed, gym.vector.AutoresetMode.SAME_STEP)
-    obs = obs.astype(np.float32)  # float64 -> float32 at the boundary
     eval_env = make_env(args.env_id, render=args.capture_video)()
     eval_env.reset(seed=args.seed + 10_000)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
@@ -559,14 +522,13 @@ def train(args: Args, run):
     buf = buffer_init(args.buffer_size, obs_dim, act_dim)  # allocated in full: it never grows
     mib = sum(x.nbytes for x in buf.data) / 2**20
     print(f"replay buffer: {mib:.1f} MiB for {args.buffer_size} transitions", file=sys.stderr)
-    ep_ret, ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64)
-    start, last_return = 0, float("nan")
+    start, ep_ret, ep_len = 0, np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64)
     restored = run.begin(num_epochs * args.steps_per_epoch, (L, buf))
     if restored:
         (L, buf), host = restored
         envs.set_attr("state", host["envs"])
         eval_env.state, rng.bit_generator.state = host["eval_env"], host["rng"]
-        obs, ep_ret, ep_len, start, last_return = (host[k] for k in ("obs", "ep_ret", "ep_len", "epoch", "last_return"))
+        obs, ep_ret, ep_len, start = (host[k] for k in ("obs", "ep_ret", "ep_len", "epoch"))
     flat = lambda x: x.reshape(S * args.num_envs, *x.shape[2:])  # [S, N, ...] -> [S*N, ...]
 
     for epoch in range(start, num_epochs):
@@ -600,8 +562,6 @@ def train(args: Args, run):
         value, opt, v_loss = value_phase(L.value, L.value_opt, data.obs, ret, args)
         L = L._replace(value=value, value_opt=opt)
         clock.append(time.time())
-        mu, space = host_mean(L.actor)(data.obs), envs.single_action_space  # where a runaway shows first
-        out_of_box = np.mean((mu < space.low) | (mu > space.high))
 
         # Bookkeeping: the NaN guard, an evaluation every eval_every epochs, the logs, a checkpoint when due
         stats = qstats | dict(cv_abs_mean=jnp.abs(a_w).mean(), value_loss=v_loss) | pstats
@@ -611,18 +571,16 @@ def train(args: Args, run):
         frames = [] if is_eval and args.capture_video else None
         ev = evaluate(eval_env, L.actor, args.n_eval_episodes, frames) if is_eval else {}
         run.save_video(frames, global_step, eval_env.metadata["render_fps"])
-        last_return = float(np.mean([r for r, _ in finished])) if finished else last_return
+        returns, lengths = (np.mean(x) for x in zip(*finished)) if finished else ("", "")  # of the episodes that ended
         row = dict(global_step=global_step, epoch=epoch) | {"charts/nu": nu, "charts/episodes": len(finished)} | losses
-        row["charts/episodic_return"] = last_return if finished else ""
-        row["eval/episodic_return"] = ev.get("episodic_return", "")
-        row["charts/episodic_length"] = np.mean([n for _, n in finished]) if finished else ""
-        row["charts/policy_std"] = np.exp(np.asarray(L.actor.log_std)).mean()
-        row |= {"charts/mu_abs_mean": np.abs(mu).mean(), "charts/mu_out_of_box": out_of_box}
-        times = dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock), strict=True))
-        run.log(row | times)
-        host = dict(epoch=epoch + 1, last_return=last_return, rng=rng.bit_generator.state, obs=obs, ep_ret=ep_ret)
-        host |= dict(ep_len=ep_len, eval_env=eval_env.state)
-        snapshot = lambda: ((L, filled(buf)), host | dict(envs=envs.get_attr("state")), (L.actor, L.critic))
+        row |= {"charts/episodic_return": returns, "eval/episodic_return": ev.get("episodic_return", "")}
+        row |= {"charts/episodic_length": lengths, "charts/policy_std": np.exp(np.asarray(L.actor.log_std)).mean()}
+        mu, box = host_mean(L.actor)(data.obs), envs.single_action_space  # where a runaway shows first
+        row |= {"charts/mu_abs_mean": abs(mu).mean(), "charts/mu_out_of_box": np.mean((mu < box.low) | (mu > box.high))}
+        run.log(row | dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock))))
+        host = dict(epoch=epoch + 1, rng=rng.bit_generator.state, obs=obs, ep_ret=ep_ret, ep_len=ep_len)
+        envs_state = lambda: dict(envs=envs.get_attr("state"), eval_env=eval_env.state)
+        snapshot = lambda: ((L, filled(buf)), host | envs_state(), (L.actor, L.critic))
         run.end_round(global_step, epoch, True, snapshot)
 
     if args.save_model:
@@ -632,25 +590,21 @@ def train(args: Args, run):
 
 
 # ---- run plumbing: nothing below this line changes what is learned ----
-# The same text in ppgi.py, ppgi_cv.py and ppgi_her.py. It reaches the algorithm only through Args, POSITIVE,
-# NON_NEGATIVE, FRACTIONS, ROUND, steps_per_round, resolve_env_id, resolve_args, make_env, model_like,
-# evaluate_model and train.
+# The same text in all three scripts. It reaches the algorithm only through Args, POSITIVE, NON_NEGATIVE, FRACTIONS,
+# ROUND, steps_per_round, resolve_env_id, resolve_args, make_env, model_like, evaluate_model and train.
 SCRIPT, CHECKPOINT = os.path.basename(__file__), "checkpoint.ckpt"  # a renamed copy reports its own name
 SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU rendering costs ~25 ms a frame at 240
 SHOWN = ("charts/episodic_return", "charts/success_rate", "eval/episodic_return", "eval/success_rate", "charts/nu")
 
 
-class UsageError(Exception):
-    """Bad input: one line on stderr and exit code 2, with nothing written."""
+class UsageError(Exception): ...  # bad input: one line on stderr and exit code 2, with nothing written
 
 
-class Stopped(Exception):
-    """Stopped(message, exit code): the run stopped before its end (a signal, or NaN/inf); one line on stderr."""
+class Stopped(Exception): ...  # Stopped(message, exit code): stopped early (a signal, NaN/inf); one line on stderr
 
 
 class Resumable(gym.Wrapper):
-    """An env whose whole state reads and writes as `state` (MuJoCo's MjData, the time-limit counter, the env's
-    RNG), so that a resumed run continues bit for bit. Vector envs reach it with get_attr / set_attr."""
+    """An env whose whole state (MjData, time-limit counter, RNG) reads and writes as `state`: resumed bit for bit."""
 
     @property
     def state(self):
@@ -665,8 +619,7 @@ class Resumable(gym.Wrapper):
 
 
 def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
-    """num_envs envs (one: in this process; more: a process each), env i seeded seed + i. The env processes
-    ignore SIGINT/SIGTERM, which reach the whole process group: this process alone decides when to stop."""
+    """num_envs envs (over one: a process each), env i seeded seed + i; the env processes ignore SIGINT/SIGTERM."""
     fns = [make_env(env_id, render) for _ in range(num_envs)]
     handlers = [signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS]
     kw = dict(autoreset_mode=autoreset_mode) | ({} if num_envs == 1 else dict(context="fork"))
@@ -701,10 +654,9 @@ def check_args(args: Args) -> Args:
 
 def render_check(env_id, conn):
     try:
-        env = make_env(env_id, render=True)()
-        env.reset(seed=0)
-        env.render()
-        env.close()
+        with make_env(env_id, render=True)() as env:
+            env.reset(seed=0)
+            env.render()
         importlib.import_module("imageio_ffmpeg")  # writes the mp4 files
         conn.send("")
     except Exception as e:
@@ -713,6 +665,7 @@ def render_check(env_id, conn):
 
 def write_atomic(path, write, mode="wb"):
     """Written beside, fsynced and renamed: a kill at any moment leaves the old file or the new one, never half."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(f"{path}.tmp", mode) as f:
         write(f)
         f.flush()
@@ -736,8 +689,7 @@ def put_arrays(arrays, like):
 
 
 class Run(contextlib.ExitStack):
-    """A run folder (config.json, progress.csv, TensorBoard events, checkpoint, models/, videos/), the progress
-    bar, SIGINT/SIGTERM and the NaN guard, for train(); what it opens closes when the `with` block ends."""
+    """For train(): a run folder (config, logs, checkpoint, models/, videos/), progress bar, signals and NaN guard."""
 
     def __init__(self, args: Args, run_dir=None, saved=None):
         super().__init__()
@@ -751,29 +703,26 @@ class Run(contextlib.ExitStack):
         except OSError as e:
             raise UsageError(f"cannot create run folder {self.dir}: {e.strerror}") from None
         self.path, self.per_round = os.path.join(self.dir, CHECKPOINT), steps_per_round(args)
-        self.ckpt_step = saved["global_step"] if saved else None
+        self.ckpt_step, self.columns = (saved["global_step"], saved["columns"]) if saved else (None, None)
         self.step = self.ckpt_step or 0
+        self.at = lambda step: f"at step {step} ({ROUND} {step // self.per_round - 1})"
 
     def begin(self, total_steps, like):
-        """Open the logs and the progress bar and take over SIGINT/SIGTERM. Resuming, return the checkpoint's
-        (tree shaped like `like`, host state), and cut progress.csv back to the checkpoint; else None."""
-        a, s, self.total = self.args, self.saved, total_steps
+        """Open the logs, bar and signals; resuming, cut progress.csv back and return (tree like `like`, host state)."""
+        a, s, self.total, csv_path = self.args, self.saved, total_steps, os.path.join(self.dir, "progress.csv")
         restored = (put_arrays(s["arrays"], like), s["host"]) if s else None
-        csv_path = os.path.join(self.dir, "progress.csv")
         if s:
             os.truncate(csv_path, s["progress_bytes"])  # rows logged after the checkpoint are redone, identically
         if a.track:
-            wandb = importlib.import_module("wandb")  # optional: checked in check_args
-            name = os.path.basename(self.dir)
-            kw = dict(project=a.wandb_project_name, entity=a.wandb_entity, sync_tensorboard=True, config=asdict(a))
-            wandb.init(**kw, name=name, id=name, resume="allow", save_code=True)
+            wandb, name = importlib.import_module("wandb"), os.path.basename(self.dir)  # checked in check_args
+            kw = dict(project=a.wandb_project_name, entity=a.wandb_entity, name=name, id=name, resume="allow")
+            wandb.init(**kw, sync_tensorboard=True, config=asdict(a), save_code=True)
             self.callback(wandb.finish)
         self.writer = self.enter_context(SummaryWriter(self.dir, purge_step=self.step + 1 if s else None))
         if not s:
             table = "\n".join(f"|{k}|{v}|" for k, v in asdict(a).items())
             self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
         self.csv = self.enter_context(open(csv_path, "a" if s else "w", newline=""))
-        self.columns = s["columns"] if s else None  # progress.csv's, once its header is written
         text = f"{a.env_id}: {total_steps // self.per_round} {ROUND}s x {self.per_round} steps, {a.num_envs} envs"
         text += f", nu={a.nu}, run folder {self.dir}" + (f", resumed at step {self.step}" if s else "")
         print(text, file=sys.stderr)
@@ -790,9 +739,6 @@ class Run(contextlib.ExitStack):
             print(f"{SCRIPT}: second {name}: stopped at once; the last checkpoint is kept", file=sys.stderr)
             os._exit(128 + signum)
         self.signum = signum
-
-    def at(self, step):
-        return f"at step {step} ({ROUND} {step // self.per_round - 1})"
 
     def check_finite(self, step, named):
         """A NaN or inf stops the run before its round is logged or checkpointed: the last checkpoint stays good."""
@@ -817,9 +763,8 @@ class Run(contextlib.ExitStack):
         wall = time.time() - self.start
         row = {k: v.item() if isinstance(v, np.generic | np.ndarray | jax.Array) else v for k, v in row.items()}
         row |= {"wall_time": round(wall, 3), "charts/SPS": int(row["global_step"] / wall)}
-        for k, v in row.items():
-            if "/" in k and v != "":
-                self.writer.add_scalar(k, v, row["global_step"])
+        for k in (k for k in row if "/" in k and row[k] != ""):
+            self.writer.add_scalar(k, row[k], row["global_step"])
         if self.columns is None:
             self.columns = list(row)
             csv.DictWriter(self.csv, self.columns).writeheader()
@@ -833,8 +778,7 @@ class Run(contextlib.ExitStack):
             print(f"{ROUND} {self.step // self.per_round - 1} step {self.step}: {text}", file=sys.stderr)
 
     def end_round(self, step, epoch, epoch_end, snapshot):
-        """Checkpoint every checkpoint-every epochs, at the end and on SIGINT/SIGTERM, which then stops the run.
-        `snapshot()` gives (tree of arrays, host state, model), taken only when a checkpoint is written."""
+        """Checkpoint when due, at the end and on a signal (then stop the run); snapshot() -> (tree, host, model)."""
         every, last = self.args.checkpoint_every, step >= self.total
         if self.signum or (every and (last or (epoch_end and (epoch + 1) % every == 0))):
             tree, host, model = snapshot()
@@ -845,7 +789,6 @@ class Run(contextlib.ExitStack):
             self.ckpt_step = step
             if self.args.keep_checkpoints:
                 path = os.path.join(self.dir, "models", f"model_{step:09d}.eqx")
-                os.makedirs(os.path.dirname(path), exist_ok=True)
                 write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
         if self.signum and not last:
             resume = f"checkpoint written; resume with: python {SCRIPT} --resume {self.dir}"
@@ -853,10 +796,9 @@ class Run(contextlib.ExitStack):
 
     def save_model(self, model):
         """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
-        a, path = self.args, os.path.join(self.dir, "model.eqx")
+        a, n, path = self.args, self.args.n_eval_episodes, os.path.join(self.dir, "model.eqx")
         write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
-        result = dict(seed=a.seed, n_eval_episodes=a.n_eval_episodes)
-        result |= evaluate_model(a.env_id, model, a.seed, a.n_eval_episodes)
+        result = dict(seed=a.seed, n_eval_episodes=n) | evaluate_model(a.env_id, model, a.seed, n)
         write_atomic(path[:-4] + ".json", lambda f: json.dump(result, f, indent=2), "w")
         print(f"model saved to {path}", file=sys.stderr)
 
@@ -864,17 +806,15 @@ class Run(contextlib.ExitStack):
 def read_config(run_dir) -> dict:
     """A run folder's config.json, which must be a run of this script."""
     path = os.path.join(run_dir, "config.json")
-    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):  # missing, not JSON, or not a dict
-        with open(path) as f:
-            cfg = json.load(f)
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError), open(path) as f:  # missing, not a JSON dict
+        cfg = json.load(f)
         if cfg["script"] == SCRIPT and "env_id" in cfg:
             return cfg
     raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
 
 
 def load_run(args: Args, argv):
-    """--resume RUN_DIR [--total-timesteps N]: the run's own config.json and checkpoint, all checked before anything
-    is touched; a larger --total-timesteps extends the run, finished or not."""
+    """--resume RUN_DIR [--total-timesteps N]: its config and checkpoint, all checked first; a larger N extends it."""
     run_dir, given = args.resume, [a.split("=")[0] for a in argv if a.startswith("--") and not a.startswith("--resume")]
     extend, others = "--total-timesteps" in given, [g for g in given if g != "--total-timesteps"]
     if others:
@@ -903,11 +843,10 @@ def load_run(args: Args, argv):
     total = args.total_timesteps if extend else cfg["total_timesteps"]
     args = check_args(Args(**{k: cfg[k] for k in names} | dict(total_timesteps=total)))
     step, end = saved["global_step"], args.total_timesteps // steps_per_round(args) * steps_per_round(args)
-    if step >= end and extend:
-        raise UsageError(f"--total-timesteps {total} does not extend {run_dir}, which is at step {step} already")
     if step >= end:
-        done = f"{run_dir} has finished ({step} steps); nothing to resume"
-        raise UsageError(f"{done} (a larger --total-timesteps extends it)")
+        more = f"--total-timesteps {total} does not extend {run_dir}, which is at step {step} already"
+        done = f"{run_dir} has finished ({step} steps); nothing to resume (a larger --total-timesteps extends it)"
+        raise UsageError(more if extend else done)
     return args, run_dir, saved
 
 
@@ -921,9 +860,8 @@ def evaluate_saved(args: Args):
     folder = os.path.dirname(os.path.abspath(path))  # the run folder, or its models/ (--keep-checkpoints)
     cfg = read_config(os.path.dirname(folder) if os.path.basename(folder) == "models" else folder)
     saved = {}  # the evaluation written at save time (model.json), if it used the same seed and episodes
-    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-        with open(path[:-4] + ".json") as f:
-            record = json.load(f)
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError), open(path[:-4] + ".json") as f:
+        record = json.load(f)
         saved = record if (record["seed"], record["n_eval_episodes"]) == (args.seed, n) else {}
     env_id = resolve_env_id(cfg["env_id"])
     try:

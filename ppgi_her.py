@@ -1,19 +1,12 @@
 """Hindsight PPGI: Proximal Policy Gradient Interpolation with Hindsight Experience Replay, on the Fetch tasks.
 
-Thesis "Proximal Policy Gradient Interpolation", Sec. 5.3: Algorithm 2 (PPGI) whose replay buffer B holds
-HER-relabelled transitions (Algorithm 1, `future` strategy). Each cycle the Gaussian policy collects E episodes
-(D), an off-policy critic Q_w is fitted on hindsight transitions from B, and the policy follows
+Thesis Sec. 5.3: Algorithm 2 (PPGI) whose replay buffer B holds HER-relabelled transitions (Algorithm 1, `future`
+strategy). Each cycle the Gaussian policy collects E episodes (D), an off-policy critic Q_w is fitted on hindsight
+transitions from B, and the policy follows (`nu = 0` is PPO, where HER has no effect; `nu = 1` the "DDPG variant")
 
     (1 - nu) * PPO-clip(A_hat)  +  nu * mean_j Q_w(s_j, g_j, mu_theta(s_j, g_j))      (Eq. 36)
 
-`nu = 0` is exactly PPO (HER then has no effect); `nu = 1` is the "DDPG variant" of Sec. 5.2.1.
-
-Top to bottom: Args; the env; networks (UVFA inputs, Sec. 2.12.2); the normaliser (App. A.4); rollouts (Alg. 2
-line 8) and evaluation; the replay buffer with HER (line 9, Alg. 1); the updates in Alg. 2's order: critic
-(lines 10-11), advantages (12), policy (13-21), V (22); train(). Below the fence line, the run plumbing (run
-folder, logs, checkpoints, signals, input checks, --eval-model), the same text in all three scripts.
-
-Usage: python ppgi_her.py --env-id FetchPush-v2 --nu 0.8
+Sections in Alg. 2's order, train() last, run plumbing below the fence. Usage: python ppgi_her.py --env-id FetchReach-v4
 """
 
 import atexit
@@ -112,8 +105,7 @@ class Args:
     critic_iters: int = 40
     """critic minibatch steps per cycle (Sec. 5.3; Appendix A.3 says 80, the original code used 40)"""
     batch_size: int | None = None
-    """off-policy batch N (critic) = M (policy Q term); default 1024 FetchReach, 4096 otherwise: the thesis' 256 and
-    1024 (Sec. 6.3.3) on each of its 4 MPI workers, whose gradients were averaged (App. A.3)"""
+    """batch N (critic) = M (Q term); default 1024 FetchReach, 4096 else: 4 MPI workers x 256 / 1024 (Sec. 6.3.3)"""
     critic_lr: float = 1e-3
     """Adam learning rate of the off-policy critic Q_w"""
     polyak: float = 0.95
@@ -121,8 +113,7 @@ class Args:
     clip_target: bool = False
     """clip the critic target to [-1/(1-gamma), 0] (not in the thesis; off by default)"""
     action_l2: float = 0.0
-    """add C * mean(mu^2) over the Q-term states to the policy loss, DDPG+HER's action penalty (not in the thesis;
-    0: off)"""
+    """C * mean(mu^2) over the Q-term states, added to the policy loss: DDPG+HER's action penalty (not in the thesis)"""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy"""
     pi_iters: int = 40
@@ -175,9 +166,8 @@ FETCH_TASKS = ("FetchReach", "FetchPush", "FetchPickAndPlace", "FetchSlide")
 
 def resolve_env_id(env_id: str) -> str:
     """Map Fetch -v1/-v2/-v3 to -v4 (the same task; gymnasium-robotics 1.4 builds only -v4, -v1 needs mujoco-py)."""
-    m = re.fullmatch(r"(Fetch\w+?)(Dense)?-v([123])", env_id)
-    if m:
-        new = f"{m.group(1)}{m.group(2) or ''}-v4"
+    new = env_id[:-1] + "4"
+    if re.fullmatch(r"Fetch\w+-v[123]", env_id):
         print(f"notice: {env_id} runs as {new} (the same task; gymnasium-robotics 1.4 has only -v4)", file=sys.stderr)
         env_id = new
     try:
@@ -222,39 +212,25 @@ class Actor(eqx.Module):
 
 
 class Critic(eqx.Module):
-    """Off-policy critic Q_w(s, g, a): 100x100 ReLU."""
+    """Off-policy critic Q_w(s, g, a): 100x100 ReLU; as Critic(in_dim, 0, key, 64, tanh), the on-policy V_u(s, g)."""
 
     net: eqx.nn.MLP
 
-    def __init__(self, in_dim, act_dim, key):
-        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", 100, 2, activation=jax.nn.relu, key=key)
+    def __init__(self, in_dim, act_dim, key, width=100, activation=jax.nn.relu):
+        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", width, 2, activation=activation, key=key)
 
-    def __call__(self, x, a):
-        return jax.vmap(self.net)(jnp.concatenate([x, a], -1))
-
-
-class Value(eqx.Module):
-    """On-policy critic V_u(s, g): 64x64 tanh."""
-
-    net: eqx.nn.MLP
-
-    def __init__(self, in_dim, key):
-        self.net = eqx.nn.MLP(in_dim, "scalar", 64, 2, activation=jax.nn.tanh, key=key)
-
-    def __call__(self, x):
-        return jax.vmap(self.net)(x)
+    def __call__(self, x, *a):
+        return jax.vmap(self.net)(jnp.concatenate([x, *a], -1))
 
 
 def build_models(obs_dim, goal_dim, act_dim, policy_std, key):
     ka, kc, kv = jax.random.split(key, 3)
     in_dim = obs_dim + goal_dim
-    return Actor(in_dim, act_dim, policy_std, ka), Critic(in_dim, act_dim, kc), Value(in_dim, kv)
+    actor, value = Actor(in_dim, act_dim, policy_std, ka), Critic(in_dim, 0, kv, 64, jax.nn.tanh)
+    return actor, Critic(in_dim, act_dim, kc), value
 
 
 # ---------------------------------------------------------------- normaliser (Appendix A.4)
-CLIP_RAW, CLIP_NORM, STD_EPS = 200.0, 5.0, 0.01
-
-
 class RunningStats(NamedTuple):
     """Running count, mean and variance per feature of one input (obs or goal), float64 on the host."""
 
@@ -268,20 +244,20 @@ class RunningStats(NamedTuple):
 
     def update(self, x):
         """Merge a batch [n, dim] (raw values clipped to +-200) into the running stats (Chan et al.)."""
-        x = np.clip(np.asarray(x, np.float64).reshape(-1, self.mean.shape[0]), -CLIP_RAW, CLIP_RAW)
+        x = np.clip(np.asarray(x, np.float64).reshape(-1, self.mean.shape[0]), -200.0, 200.0)
         n, delta = self.count + len(x), x.mean(0) - self.mean
         m2 = self.var * self.count + x.var(0) * len(x) + delta**2 * self.count * len(x) / n
         return RunningStats(n, self.mean + delta * len(x) / n, m2 / n)
 
     def params(self):
         """The float32 mean and std (floored at 0.01) that the networks' inputs are normalised with."""
-        return jnp.asarray(self.mean, jnp.float32), jnp.asarray(np.maximum(np.sqrt(self.var), STD_EPS), jnp.float32)
+        return jnp.asarray(self.mean, jnp.float32), jnp.asarray(np.maximum(np.sqrt(self.var), 0.01), jnp.float32)
 
 
 def net_input(norm, obs, goal, xp=jnp):
     """[normalised obs, normalised goal], the input of every network; norm = (obs_stats.params(),
     goal_stats.params()). Raw values are clipped to +-200, standardised, clipped to +-5. With xp=np, on the host."""
-    f = lambda x, mean, std: ((x.clip(-CLIP_RAW, CLIP_RAW) - mean) / std).clip(-CLIP_NORM, CLIP_NORM)
+    f = lambda x, mean, std: ((x.clip(-200.0, 200.0) - mean) / std).clip(-5.0, 5.0)
     return xp.concatenate([f(obs, *norm[0]), f(goal, *norm[1])], -1)
 
 
@@ -297,9 +273,8 @@ class Episodes(NamedTuple):
 
 
 def run_episodes(envs, policy, n_episodes, T, frames=None) -> Episodes:
-    """Fixed-length episodes on all envs at once, all reset together (no transition crosses a reset).
-    `policy(obs, goal)` acts for all envs at each vector step. With a `frames` list, the first episode of env 0
-    is rendered into it."""
+    """Fixed-length episodes on all envs at once, all reset together: no transition crosses a reset. `policy(obs,
+    goal)` acts for all envs at each vector step; with a `frames` list, env 0's first episode is rendered into it."""
     n, (obs_dim, goal_dim), space = envs.num_envs, env_dims(envs.single_observation_space), envs.single_action_space
     E = -(-n_episodes // n) * n
     shapes = [(T + 1, obs_dim), (T + 1, goal_dim), (goal_dim,), (T, *space.shape), (T,)]
@@ -319,8 +294,7 @@ def run_episodes(envs, policy, n_episodes, T, frames=None) -> Episodes:
 
 
 def host_mean(actor):
-    """The mean network's forward in numpy, for acting on the host. One call per vector step costs about
-    20 us against 150-300 us for a jitted call (measured on 2 cores); the envs wait for it at every step."""
+    """The mean network's forward in numpy, for acting on the host: ~20 us a call against 150-300 us jitted."""
     layers = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in actor.mean.layers]
 
     def mean(x):
@@ -342,8 +316,7 @@ def make_policy(actor, norm, rng, act_space, strong_exploration=False, determini
             return mu
         if not strong_exploration:
             return mu + std * rng.standard_normal(mu.shape).astype(np.float32)
-        # Appendix A.5: w.p. 0.2 a uniform action, else a Gaussian sample with std 0.6 (the thesis' reading
-        # of HER's exploration). The PPO ratio still uses pi_theta_k, as the original code did.
+        # Appendix A.5, the thesis' reading of HER's exploration; the PPO ratio still uses pi_theta_k, as HER's code did
         a = mu + 0.6 * rng.standard_normal(mu.shape).astype(np.float32)
         uniform = rng.uniform(act_space.low, act_space.high, mu.shape).astype(np.float32)
         return np.where(rng.random((len(mu), 1)) < 0.2, uniform, a)
@@ -357,8 +330,7 @@ EVAL_KEYS = ("success_rate", "success_rate_any", "episodic_return")
 def evaluate(envs, actor, norm, n_episodes, T, frames=None):
     """Success and return of the deterministic mean action over n episodes."""
     ep = run_episodes(envs, make_policy(actor, norm, None, None, deterministic=True), n_episodes, T, frames)
-    results = ep.success.mean(), ep.success_any.mean(), ep.reward.sum(1).mean()
-    return dict(zip(EVAL_KEYS, map(float, results), strict=True))
+    return dict(zip(EVAL_KEYS, map(float, (ep.success.mean(), ep.success_any.mean(), ep.reward.sum(1).mean()))))
 
 
 def model_like(env_id):
@@ -371,8 +343,7 @@ def model_like(env_id):
 
 def evaluate_model(env_id, model, seed, n_episodes):
     """Evaluation on an env of its own seeded `seed`: what --save-model records and --eval-model repeats."""
-    envs = gym.vector.SyncVectorEnv([make_env(env_id)], autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    envs.reset(seed=seed)
+    envs, _ = make_vector_env(env_id, 1, seed, gym.vector.AutoresetMode.DISABLED)
     actor, _, obs_stats, goal_stats = model
     norm, T = (obs_stats.params(), goal_stats.params()), gym.spec(env_id).max_episode_steps
     return evaluate(envs, actor, norm, n_episodes, T)
@@ -579,7 +550,7 @@ class Learner(NamedTuple):
     actor: Actor
     critic: Critic
     critic_target: Critic
-    value: Value
+    value: Critic
     actor_opt: optax.OptState
     critic_opt: optax.OptState
     value_opt: optax.OptState
@@ -616,12 +587,12 @@ def train(args: Args, run):
     print(f"replay buffer: {mib:.1f} MiB for {capacity} episodes ({capacity * T} transitions)", file=sys.stderr)
     rng = np.random.default_rng(args.seed)
     future_p = 1 - 1 / (1 + args.her_k) if args.her else 0.0  # Alg. 1: the share of relabelled transitions
-    start, last_eval, restored = 0, {}, run.begin(num_cycles * E * T, (L, buf))
+    start, restored = 0, run.begin(num_cycles * E * T, (L, buf))
     if restored:
         (L, buf), host = restored
         envs.set_attr("state", host["envs"])
         eval_envs.set_attr("state", host["eval_envs"])
-        rng.bit_generator.state, start, last_eval = host["rng"], host["cycle"], host["last_eval"]
+        rng.bit_generator.state, start = host["rng"], host["cycle"]
 
     for cycle in range(start, num_cycles):
         epoch, global_step, clock = cycle // args.cycles_per_epoch, (cycle + 1) * E * T, [time.time()]
@@ -660,29 +631,26 @@ def train(args: Args, run):
         value, opt, v_loss = value_phase(L.value, L.value_opt, norm, obs, goal, ret.T.reshape(-1), args)
         L = L._replace(value=value, value_opt=opt)
         clock.append(time.time())
-        mu = host_mean(L.actor)(net_input(jax.tree.map(np.asarray, norm), obs, goal, np))  # where a runaway shows first
-        out_of_box = np.mean((mu < space.low) | (mu > space.high))
 
         # Bookkeeping: the NaN guard, an evaluation every epoch, the logs, a checkpoint when due
         losses = {f"losses/{k}": float(v) for k, v in (qstats | dict(value_loss=v_loss) | pstats).items()}
         run.check_finite(global_step, {"observations": ep.obs, "achieved goals": ep.ag} | losses | L._asdict())
         epoch_end = (cycle + 1) % args.cycles_per_epoch == 0
         is_eval = epoch_end or cycle == num_cycles - 1
-        if is_eval:
-            frames = [] if args.capture_video else None
-            last_eval = evaluate(eval_envs, L.actor, norm, args.n_eval_episodes, T, frames)
-            run.save_video(frames, global_step, eval_envs.metadata.get("render_fps", 25))
+        frames = [] if is_eval and args.capture_video else None
+        ev = evaluate(eval_envs, L.actor, norm, args.n_eval_episodes, T, frames) if is_eval else {}
+        run.save_video(frames, global_step, eval_envs.metadata.get("render_fps", 25))
         row = dict(global_step=global_step, epoch=epoch, cycle=cycle) | {"charts/nu": nu} | losses
         row |= {"charts/episodic_return": ep.reward.sum(1).mean(), "charts/success_rate": ep.success.mean()}
         row |= {"charts/success_rate_any": ep.success_any.mean(), "charts/policy_std": np.exp(L.actor.log_std).mean()}
+        mu = host_mean(L.actor)(net_input(jax.tree.map(np.asarray, norm), obs, goal, np))  # where a runaway shows first
+        out_of_box = np.mean((mu < space.low) | (mu > space.high))
         row |= {"charts/mu_abs_mean": np.abs(mu).mean(), "charts/mu_out_of_box": out_of_box}
-        row |= {f"eval/{k}": last_eval[k] if is_eval else "" for k in EVAL_KEYS}
-        times = dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock), strict=True))
-        run.log(row | times)
+        row |= {f"eval/{k}": ev.get(k, "") for k in EVAL_KEYS}
+        run.log(row | dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock))))
         model = (L.actor, L.critic, L.obs_stats, L.goal_stats)
-        host = dict(cycle=cycle + 1, last_eval=last_eval, rng=rng.bit_generator.state)
         envs_state = lambda: dict(envs=envs.get_attr("state"), eval_envs=eval_envs.get_attr("state"))
-        snapshot = lambda: ((L, filled(buf)), host | envs_state(), model)
+        snapshot = lambda: ((L, filled(buf)), dict(cycle=cycle + 1, rng=rng.bit_generator.state) | envs_state(), model)
         run.end_round(global_step, epoch, epoch_end, snapshot)
 
     if args.save_model:
@@ -692,25 +660,21 @@ def train(args: Args, run):
 
 
 # ---- run plumbing: nothing below this line changes what is learned ----
-# The same text in ppgi.py, ppgi_cv.py and ppgi_her.py. It reaches the algorithm only through Args, POSITIVE,
-# NON_NEGATIVE, FRACTIONS, ROUND, steps_per_round, resolve_env_id, resolve_args, make_env, model_like,
-# evaluate_model and train.
+# The same text in all three scripts. It reaches the algorithm only through Args, POSITIVE, NON_NEGATIVE, FRACTIONS,
+# ROUND, steps_per_round, resolve_env_id, resolve_args, make_env, model_like, evaluate_model and train.
 SCRIPT, CHECKPOINT = os.path.basename(__file__), "checkpoint.ckpt"  # a renamed copy reports its own name
 SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU rendering costs ~25 ms a frame at 240
 SHOWN = ("charts/episodic_return", "charts/success_rate", "eval/episodic_return", "eval/success_rate", "charts/nu")
 
 
-class UsageError(Exception):
-    """Bad input: one line on stderr and exit code 2, with nothing written."""
+class UsageError(Exception): ...  # bad input: one line on stderr and exit code 2, with nothing written
 
 
-class Stopped(Exception):
-    """Stopped(message, exit code): the run stopped before its end (a signal, or NaN/inf); one line on stderr."""
+class Stopped(Exception): ...  # Stopped(message, exit code): stopped early (a signal, NaN/inf); one line on stderr
 
 
 class Resumable(gym.Wrapper):
-    """An env whose whole state reads and writes as `state` (MuJoCo's MjData, the time-limit counter, the env's
-    RNG), so that a resumed run continues bit for bit. Vector envs reach it with get_attr / set_attr."""
+    """An env whose whole state (MjData, time-limit counter, RNG) reads and writes as `state`: resumed bit for bit."""
 
     @property
     def state(self):
@@ -725,8 +689,7 @@ class Resumable(gym.Wrapper):
 
 
 def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
-    """num_envs envs (one: in this process; more: a process each), env i seeded seed + i. The env processes
-    ignore SIGINT/SIGTERM, which reach the whole process group: this process alone decides when to stop."""
+    """num_envs envs (over one: a process each), env i seeded seed + i; the env processes ignore SIGINT/SIGTERM."""
     fns = [make_env(env_id, render) for _ in range(num_envs)]
     handlers = [signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS]
     kw = dict(autoreset_mode=autoreset_mode) | ({} if num_envs == 1 else dict(context="fork"))
@@ -761,10 +724,9 @@ def check_args(args: Args) -> Args:
 
 def render_check(env_id, conn):
     try:
-        env = make_env(env_id, render=True)()
-        env.reset(seed=0)
-        env.render()
-        env.close()
+        with make_env(env_id, render=True)() as env:
+            env.reset(seed=0)
+            env.render()
         importlib.import_module("imageio_ffmpeg")  # writes the mp4 files
         conn.send("")
     except Exception as e:
@@ -773,6 +735,7 @@ def render_check(env_id, conn):
 
 def write_atomic(path, write, mode="wb"):
     """Written beside, fsynced and renamed: a kill at any moment leaves the old file or the new one, never half."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(f"{path}.tmp", mode) as f:
         write(f)
         f.flush()
@@ -796,8 +759,7 @@ def put_arrays(arrays, like):
 
 
 class Run(contextlib.ExitStack):
-    """A run folder (config.json, progress.csv, TensorBoard events, checkpoint, models/, videos/), the progress
-    bar, SIGINT/SIGTERM and the NaN guard, for train(); what it opens closes when the `with` block ends."""
+    """For train(): a run folder (config, logs, checkpoint, models/, videos/), progress bar, signals and NaN guard."""
 
     def __init__(self, args: Args, run_dir=None, saved=None):
         super().__init__()
@@ -811,29 +773,26 @@ class Run(contextlib.ExitStack):
         except OSError as e:
             raise UsageError(f"cannot create run folder {self.dir}: {e.strerror}") from None
         self.path, self.per_round = os.path.join(self.dir, CHECKPOINT), steps_per_round(args)
-        self.ckpt_step = saved["global_step"] if saved else None
+        self.ckpt_step, self.columns = (saved["global_step"], saved["columns"]) if saved else (None, None)
         self.step = self.ckpt_step or 0
+        self.at = lambda step: f"at step {step} ({ROUND} {step // self.per_round - 1})"
 
     def begin(self, total_steps, like):
-        """Open the logs and the progress bar and take over SIGINT/SIGTERM. Resuming, return the checkpoint's
-        (tree shaped like `like`, host state), and cut progress.csv back to the checkpoint; else None."""
-        a, s, self.total = self.args, self.saved, total_steps
+        """Open the logs, bar and signals; resuming, cut progress.csv back and return (tree like `like`, host state)."""
+        a, s, self.total, csv_path = self.args, self.saved, total_steps, os.path.join(self.dir, "progress.csv")
         restored = (put_arrays(s["arrays"], like), s["host"]) if s else None
-        csv_path = os.path.join(self.dir, "progress.csv")
         if s:
             os.truncate(csv_path, s["progress_bytes"])  # rows logged after the checkpoint are redone, identically
         if a.track:
-            wandb = importlib.import_module("wandb")  # optional: checked in check_args
-            name = os.path.basename(self.dir)
-            kw = dict(project=a.wandb_project_name, entity=a.wandb_entity, sync_tensorboard=True, config=asdict(a))
-            wandb.init(**kw, name=name, id=name, resume="allow", save_code=True)
+            wandb, name = importlib.import_module("wandb"), os.path.basename(self.dir)  # checked in check_args
+            kw = dict(project=a.wandb_project_name, entity=a.wandb_entity, name=name, id=name, resume="allow")
+            wandb.init(**kw, sync_tensorboard=True, config=asdict(a), save_code=True)
             self.callback(wandb.finish)
         self.writer = self.enter_context(SummaryWriter(self.dir, purge_step=self.step + 1 if s else None))
         if not s:
             table = "\n".join(f"|{k}|{v}|" for k, v in asdict(a).items())
             self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
         self.csv = self.enter_context(open(csv_path, "a" if s else "w", newline=""))
-        self.columns = s["columns"] if s else None  # progress.csv's, once its header is written
         text = f"{a.env_id}: {total_steps // self.per_round} {ROUND}s x {self.per_round} steps, {a.num_envs} envs"
         text += f", nu={a.nu}, run folder {self.dir}" + (f", resumed at step {self.step}" if s else "")
         print(text, file=sys.stderr)
@@ -850,9 +809,6 @@ class Run(contextlib.ExitStack):
             print(f"{SCRIPT}: second {name}: stopped at once; the last checkpoint is kept", file=sys.stderr)
             os._exit(128 + signum)
         self.signum = signum
-
-    def at(self, step):
-        return f"at step {step} ({ROUND} {step // self.per_round - 1})"
 
     def check_finite(self, step, named):
         """A NaN or inf stops the run before its round is logged or checkpointed: the last checkpoint stays good."""
@@ -877,9 +833,8 @@ class Run(contextlib.ExitStack):
         wall = time.time() - self.start
         row = {k: v.item() if isinstance(v, np.generic | np.ndarray | jax.Array) else v for k, v in row.items()}
         row |= {"wall_time": round(wall, 3), "charts/SPS": int(row["global_step"] / wall)}
-        for k, v in row.items():
-            if "/" in k and v != "":
-                self.writer.add_scalar(k, v, row["global_step"])
+        for k in (k for k in row if "/" in k and row[k] != ""):
+            self.writer.add_scalar(k, row[k], row["global_step"])
         if self.columns is None:
             self.columns = list(row)
             csv.DictWriter(self.csv, self.columns).writeheader()
@@ -893,8 +848,7 @@ class Run(contextlib.ExitStack):
             print(f"{ROUND} {self.step // self.per_round - 1} step {self.step}: {text}", file=sys.stderr)
 
     def end_round(self, step, epoch, epoch_end, snapshot):
-        """Checkpoint every checkpoint-every epochs, at the end and on SIGINT/SIGTERM, which then stops the run.
-        `snapshot()` gives (tree of arrays, host state, model), taken only when a checkpoint is written."""
+        """Checkpoint when due, at the end and on a signal (then stop the run); snapshot() -> (tree, host, model)."""
         every, last = self.args.checkpoint_every, step >= self.total
         if self.signum or (every and (last or (epoch_end and (epoch + 1) % every == 0))):
             tree, host, model = snapshot()
@@ -905,7 +859,6 @@ class Run(contextlib.ExitStack):
             self.ckpt_step = step
             if self.args.keep_checkpoints:
                 path = os.path.join(self.dir, "models", f"model_{step:09d}.eqx")
-                os.makedirs(os.path.dirname(path), exist_ok=True)
                 write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
         if self.signum and not last:
             resume = f"checkpoint written; resume with: python {SCRIPT} --resume {self.dir}"
@@ -913,10 +866,9 @@ class Run(contextlib.ExitStack):
 
     def save_model(self, model):
         """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
-        a, path = self.args, os.path.join(self.dir, "model.eqx")
+        a, n, path = self.args, self.args.n_eval_episodes, os.path.join(self.dir, "model.eqx")
         write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
-        result = dict(seed=a.seed, n_eval_episodes=a.n_eval_episodes)
-        result |= evaluate_model(a.env_id, model, a.seed, a.n_eval_episodes)
+        result = dict(seed=a.seed, n_eval_episodes=n) | evaluate_model(a.env_id, model, a.seed, n)
         write_atomic(path[:-4] + ".json", lambda f: json.dump(result, f, indent=2), "w")
         print(f"model saved to {path}", file=sys.stderr)
 
@@ -924,17 +876,15 @@ class Run(contextlib.ExitStack):
 def read_config(run_dir) -> dict:
     """A run folder's config.json, which must be a run of this script."""
     path = os.path.join(run_dir, "config.json")
-    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):  # missing, not JSON, or not a dict
-        with open(path) as f:
-            cfg = json.load(f)
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError), open(path) as f:  # missing, not a JSON dict
+        cfg = json.load(f)
         if cfg["script"] == SCRIPT and "env_id" in cfg:
             return cfg
     raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
 
 
 def load_run(args: Args, argv):
-    """--resume RUN_DIR [--total-timesteps N]: the run's own config.json and checkpoint, all checked before anything
-    is touched; a larger --total-timesteps extends the run, finished or not."""
+    """--resume RUN_DIR [--total-timesteps N]: its config and checkpoint, all checked first; a larger N extends it."""
     run_dir, given = args.resume, [a.split("=")[0] for a in argv if a.startswith("--") and not a.startswith("--resume")]
     extend, others = "--total-timesteps" in given, [g for g in given if g != "--total-timesteps"]
     if others:
@@ -963,11 +913,10 @@ def load_run(args: Args, argv):
     total = args.total_timesteps if extend else cfg["total_timesteps"]
     args = check_args(Args(**{k: cfg[k] for k in names} | dict(total_timesteps=total)))
     step, end = saved["global_step"], args.total_timesteps // steps_per_round(args) * steps_per_round(args)
-    if step >= end and extend:
-        raise UsageError(f"--total-timesteps {total} does not extend {run_dir}, which is at step {step} already")
     if step >= end:
-        done = f"{run_dir} has finished ({step} steps); nothing to resume"
-        raise UsageError(f"{done} (a larger --total-timesteps extends it)")
+        more = f"--total-timesteps {total} does not extend {run_dir}, which is at step {step} already"
+        done = f"{run_dir} has finished ({step} steps); nothing to resume (a larger --total-timesteps extends it)"
+        raise UsageError(more if extend else done)
     return args, run_dir, saved
 
 
@@ -981,9 +930,8 @@ def evaluate_saved(args: Args):
     folder = os.path.dirname(os.path.abspath(path))  # the run folder, or its models/ (--keep-checkpoints)
     cfg = read_config(os.path.dirname(folder) if os.path.basename(folder) == "models" else folder)
     saved = {}  # the evaluation written at save time (model.json), if it used the same seed and episodes
-    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-        with open(path[:-4] + ".json") as f:
-            record = json.load(f)
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError), open(path[:-4] + ".json") as f:
+        record = json.load(f)
         saved = record if (record["seed"], record["n_eval_episodes"]) == (args.seed, n) else {}
     env_id = resolve_env_id(cfg["env_id"])
     try:
