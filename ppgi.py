@@ -193,21 +193,32 @@ class Actor(eqx.Module):
 
 
 class Critic(eqx.Module):
-    """Off-policy critic Q_w(s, a): 100x100 ReLU; as Critic(in_dim, 0, key, 64, tanh), the on-policy V_u(s)."""
+    """Off-policy critic Q_w(s, a): 100x100 ReLU."""
 
     net: eqx.nn.MLP
 
-    def __init__(self, in_dim, act_dim, key, width=100, activation=jax.nn.relu):
-        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", width, 2, activation=activation, key=key)
+    def __init__(self, in_dim, act_dim, key):
+        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", 100, 2, activation=jax.nn.relu, key=key)
 
-    def __call__(self, x, *a):
-        return jax.vmap(self.net)(jnp.concatenate([x, *a], -1))
+    def __call__(self, x, a):
+        return jax.vmap(self.net)(jnp.concatenate([x, a], -1))
+
+
+class Value(eqx.Module):
+    """On-policy critic V_u(s): 64x64 tanh."""
+
+    net: eqx.nn.MLP
+
+    def __init__(self, in_dim, key):
+        self.net = eqx.nn.MLP(in_dim, "scalar", 64, 2, activation=jax.nn.tanh, key=key)
+
+    def __call__(self, x):
+        return jax.vmap(self.net)(x)
 
 
 def build_models(obs_dim, act_dim, policy_std, key):
     ka, kc, kv = jax.random.split(key, 3)
-    actor, value = Actor(obs_dim, act_dim, policy_std, ka), Critic(obs_dim, 0, kv, 64, jax.nn.tanh)
-    return actor, Critic(obs_dim, act_dim, kc), value
+    return Actor(obs_dim, act_dim, policy_std, ka), Critic(obs_dim, act_dim, kc), Value(obs_dim, kv)
 
 
 # ---------------------------------------------------------------- rollouts (Alg. 2 line 8) and evaluation
@@ -465,7 +476,7 @@ class Learner(NamedTuple):
     actor: Actor
     critic: Critic
     critic_target: Critic
-    value: Critic
+    value: Value
     actor_opt: optax.OptState
     critic_opt: optax.OptState
     value_opt: optax.OptState

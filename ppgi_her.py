@@ -212,22 +212,33 @@ class Actor(eqx.Module):
 
 
 class Critic(eqx.Module):
-    """Off-policy critic Q_w(s, g, a): 100x100 ReLU; as Critic(in_dim, 0, key, 64, tanh), the on-policy V_u(s, g)."""
+    """Off-policy critic Q_w(s, g, a): 100x100 ReLU."""
 
     net: eqx.nn.MLP
 
-    def __init__(self, in_dim, act_dim, key, width=100, activation=jax.nn.relu):
-        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", width, 2, activation=activation, key=key)
+    def __init__(self, in_dim, act_dim, key):
+        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", 100, 2, activation=jax.nn.relu, key=key)
 
-    def __call__(self, x, *a):
-        return jax.vmap(self.net)(jnp.concatenate([x, *a], -1))
+    def __call__(self, x, a):
+        return jax.vmap(self.net)(jnp.concatenate([x, a], -1))
+
+
+class Value(eqx.Module):
+    """On-policy critic V_u(s, g): 64x64 tanh."""
+
+    net: eqx.nn.MLP
+
+    def __init__(self, in_dim, key):
+        self.net = eqx.nn.MLP(in_dim, "scalar", 64, 2, activation=jax.nn.tanh, key=key)
+
+    def __call__(self, x):
+        return jax.vmap(self.net)(x)
 
 
 def build_models(obs_dim, goal_dim, act_dim, policy_std, key):
     ka, kc, kv = jax.random.split(key, 3)
     in_dim = obs_dim + goal_dim
-    actor, value = Actor(in_dim, act_dim, policy_std, ka), Critic(in_dim, 0, kv, 64, jax.nn.tanh)
-    return actor, Critic(in_dim, act_dim, kc), value
+    return Actor(in_dim, act_dim, policy_std, ka), Critic(in_dim, act_dim, kc), Value(in_dim, kv)
 
 
 # ---------------------------------------------------------------- normaliser (Appendix A.4)
@@ -550,7 +561,7 @@ class Learner(NamedTuple):
     actor: Actor
     critic: Critic
     critic_target: Critic
-    value: Critic
+    value: Value
     actor_opt: optax.OptState
     critic_opt: optax.OptState
     value_opt: optax.OptState
