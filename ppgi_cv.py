@@ -123,6 +123,8 @@ class Args:
     """epochs between two evaluations (0: only at the end)"""
     cv_samples: int = 1
     """draws e ~ N(0, I) for the expectation of Eq. 37 (Qbar), each an antithetic pair (e, -e): 2 critic calls"""
+    cv_order: Literal["normalise-then-subtract", "subtract-then-normalise"] = "normalise-then-subtract"
+    """l = A_hat - A_w: normalise A_hat over D, then subtract A_w (the thesis' code), or normalise the difference"""
 
 
 # Range tables (checked first), and the update round of Alg. 2
@@ -398,14 +400,18 @@ def gae(rewards, values, next_values, terminated, dones, gamma, lam):
     return lax.scan(step, init, (rewards, values, next_values, terminated, dones), reverse=True)[1]
 
 
+def normalised(x):
+    return (x - x.mean()) / (x.std() + 1e-8)
+
+
 @eqx.filter_jit
-def advantages(value, d, gamma, lam):
+def advantages(value, d, gamma, lam, normalise=True):
     """GAE over D (time-major [S, N] per env; the epoch's last step bootstraps as a truncation), with the
-    advantages normalised over the batch. Returns flat [S*N] advantages and returns-to-go."""
+    advantages normalised over the batch if `normalise`. Returns flat [S*N] advantages and returns-to-go."""
     S, N = d.reward.shape
     v, nv = (value(x.reshape(S * N, -1)).reshape(S, N) for x in (d.obs, d.next_obs))
     adv, ret = gae(d.reward, v, nv, d.terminated, d.done.at[-1].set(1.0), gamma, lam)  # the epoch ends as a truncation
-    return ((adv - adv.mean()) / (adv.std() + 1e-8)).reshape(-1), ret.reshape(-1)
+    return (normalised(adv) if normalise else adv).reshape(-1), ret.reshape(-1)
 
 
 # ---------------------------------------------------------------- learning signals (Alg. 2 lines 13-19, Eq. 37)
@@ -557,11 +563,13 @@ def train(args: Args, run):
         clock.append(time.time())
 
         # Alg. 2 line 12: GAE on D with V_u
-        adv, ret = advantages(L.value, d, args.gamma, args.gae_lambda)
-        # Alg. 2 lines 13-19: l = A_hat - A_w, b = 1. A_hat is normalised over D, then A_w (reward units) is
-        # subtracted: the two are in different units, so Eq. 35's cancellation against the Q term is approximate.
+        first = args.cv_order == "normalise-then-subtract"
+        adv, ret = advantages(L.value, d, args.gamma, args.gae_lambda, normalise=first)
+        # Alg. 2 lines 13-19: l = A_hat - A_w, b = 1. The default is the thesis' MuJoCo code (ipg_ppo), what its
+        # figures measured: A_hat normalised over D, then A_w (reward units) subtracted, so Eq. 35's cancellation
+        # against the Q term holds only up to A_hat's scale. The other order normalises the difference.
         a_w = control_variate(L.critic, L.actor, flat(d.obs), flat(d.action), kc, args.cv_samples)
-        data = OnPolicyBatch(flat(d.obs), flat(d.action), adv - a_w)
+        data = OnPolicyBatch(flat(d.obs), flat(d.action), adv - a_w if first else normalised(adv - a_w))
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
         b = jnp.float32(1.0)  # with the control variate the Q term's weight is 1 (Alg. 2 line 16)

@@ -126,6 +126,18 @@ def test_cv_samples_must_be_positive(cli, tmp_path):
     assert code == 2 and err.strip() == "ppgi_cv.py: error: --cv-samples must be positive, got 0"
 
 
+def test_cv_order_flag_runs_the_other_order_and_is_recorded(run, tmp_path):
+    p = run("ppgi_cv.py", "--env-id", "Hopper-v5", "--cv-order", "subtract-then-normalise", *TINY)
+    assert p.returncode == 0, p.stderr
+    d = only_run_dir(tmp_path)
+    assert json.load(open(os.path.join(d, "config.json")))["cv_order"] == "subtract-then-normalise"
+    assert len(list(csv.DictReader(open(os.path.join(d, "progress.csv"))))) == 3
+
+
+def test_cv_order_must_be_one_of_the_two(cli, tmp_path):
+    assert_refused_by_the_parser(*cli("ppgi_cv.py", "--cv-order", "both"), tmp_path)
+
+
 def test_model_of_another_script_is_refused(run, tmp_path):
     d = tmp_path / "runs" / "x"
     d.mkdir(parents=True)

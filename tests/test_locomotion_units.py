@@ -224,6 +224,26 @@ def test_advantages_cut_the_epoch_as_a_truncation():
     np.testing.assert_allclose(ret[2, 0], d.reward[2, 0], rtol=1e-6)  # the terminal step: no bootstrap
 
 
+def test_cv_orders_normalise_a_hat_or_the_difference():
+    """ppgi_cv's two orders of Alg. 2 lines 13-19: normalise(A_hat) - A_w (default, the thesis' code) against
+    normalise(A_hat - A_w); the raw advantages are the normalised ones before normalisation."""
+    _, critic, value = ppgi_cv.build_models(OD, AD, np.exp(-0.5), jax.random.PRNGKey(0))
+    S, N = 8, 2
+    rng = np.random.default_rng(2)
+    f = lambda *s: rng.normal(size=(S, N, *s)).astype(np.float32)
+    z = np.zeros((S, N), np.float32)
+    d = ppgi_cv.Rollout(f(OD), f(AD), 3 * f(), f(OD), z, z.copy())
+    adv_norm, ret = ppgi_cv.advantages(value, d, 0.99, 0.95)
+    adv_raw, ret_raw = ppgi_cv.advantages(value, d, 0.99, 0.95, normalise=False)
+    np.testing.assert_array_equal(np.asarray(ret), np.asarray(ret_raw))
+    np.testing.assert_allclose(np.asarray(ppgi_cv.normalised(adv_raw)), np.asarray(adv_norm), rtol=1e-5, atol=1e-6)
+    assert float(jnp.std(adv_raw)) > 1.5  # reward units, not standardised
+    a_w = jnp.asarray(rng.normal(size=S * N).astype(np.float32))
+    other = ppgi_cv.normalised(adv_raw - a_w)
+    np.testing.assert_allclose([float(other.mean()), float(other.std())], [0.0, 1.0], atol=1e-5)
+    assert float(jnp.abs(other - (adv_norm - a_w)).max()) > 0.1  # the orders give different signals
+
+
 def test_collect_never_stores_a_transition_across_a_reset():
     # in-process envs: this test process already runs JAX, which must not be forked
     envs = gym.vector.SyncVectorEnv(
