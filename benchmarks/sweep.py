@@ -65,14 +65,15 @@ class Budget:
 @dataclass
 class Experiment:
     title: str
-    env_id: str
+    env_ids: tuple  # the tasks: every run is run on each (its --env-id)
     metric: str  # the progress.csv column plotted (an eval column)
     runs: dict  # label -> (script, {flag: value}); value None is a bare switch
-    panels: dict  # panel title -> labels drawn in it
+    panels: dict  # panel title -> (env id, labels drawn in it)
     budgets: dict  # "small" / "full" -> Budget
     threshold: float = None  # summary: first step where a seed's metric reaches it
     per_run: dict = field(default_factory=dict)  # label -> {budget: {flag: value}} overrides (e.g. a run's length)
     only: dict = field(default_factory=dict)  # label -> the budgets it runs at (default: all)
+    profile: bool = False  # plot a performance profile of the final scores too (Agarwal et al., 2021)
 
 
 # FetchReach: the thesis' cycle is 50 episodes and 10 cycles per epoch (25k steps per epoch, ~40 epochs to
@@ -88,7 +89,7 @@ _SNAPSHOTS = {"--save-model": None, "--keep-checkpoints": None, "--checkpoint-ev
 EXPERIMENTS = {
     "fig8": Experiment(
         title="Fig. 8: hindsight PPGI on FetchReach-v4, nu sweep with and without HER",
-        env_id="FetchReach-v4",
+        env_ids=("FetchReach-v4",),
         metric="eval/success_rate",
         threshold=0.9,
         runs={
@@ -99,48 +100,52 @@ EXPERIMENTS = {
             "nu=1, no HER": ("ppgi_her.py", {"--nu": 1.0, "--no-her": None}),
         },
         panels={
-            "Fig. 8a: with HER": ["nu=0 (PPO)", "nu=0.4", "nu=0.8", "nu=1"],
-            "Fig. 8b: nu=1 without HER (with HER for reference)": ["nu=1", "nu=1, no HER"],
+            "Fig. 8a: with HER": ("FetchReach-v4", ["nu=0 (PPO)", "nu=0.4", "nu=0.8", "nu=1"]),
+            "Fig. 8b: nu=1 without HER (with HER for reference)": ("FetchReach-v4", ["nu=1", "nu=1, no HER"]),
         },
         budgets={
             "small": Budget(
                 (1, 2, 3),
-                {"--env-id": "FetchReach-v4", "--total-timesteps": 70_000, **_FETCH_SMALL},
+                {"--total-timesteps": 70_000, **_FETCH_SMALL},
                 "10 episodes x 4 cycles per epoch (thesis: 50 x 10), 70k steps, 3 seeds",
             ),
             "full": Budget(
                 (1, 2, 3, 4, 5),
-                {"--env-id": "FetchReach-v4", "--total-timesteps": 1_250_000},
+                {"--total-timesteps": 1_250_000},
                 "thesis: 50 epochs of 10 cycles x 50 episodes, batch 256 on each of 4 workers (1024), 5 seeds",
             ),
         },
     ),
     "fig5": Experiment(
-        title="Fig. 5a: PPGI on HalfCheetah-v5, nu sweep",
-        env_id="HalfCheetah-v5",
+        title="Fig. 5: PPGI on HalfCheetah-v5 and Ant-v5, nu sweep",
+        env_ids=("HalfCheetah-v5", "Ant-v5"),
         metric="eval/episodic_return",
         runs={
             "nu=0 (PPO)": ("ppgi.py", {"--nu": 0.0}),
             "nu=0.2": ("ppgi.py", {"--nu": 0.2}),
             "nu=1": ("ppgi.py", {"--nu": 1.0}),
         },
-        panels={"Fig. 5a: HalfCheetah-v5": ["nu=0 (PPO)", "nu=0.2", "nu=1"]},
+        panels={
+            "Fig. 5a: HalfCheetah-v5": ("HalfCheetah-v5", ["nu=0 (PPO)", "nu=0.2", "nu=1"]),
+            "Fig. 5b: Ant-v5": ("Ant-v5", ["nu=0 (PPO)", "nu=0.2", "nu=1"]),
+        },
+        profile=True,
         budgets={
             "small": Budget(
                 (1, 2, 3),
-                {"--env-id": "HalfCheetah-v5", "--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5},
+                {"--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5},
                 "80k steps = 20 epochs of 4000, eval (5 episodes) every 2 epochs, 3 seeds",
             ),
             "full": Budget(
                 (1, 2, 3, 4, 5),
-                {"--env-id": "HalfCheetah-v5", "--total-timesteps": 1_000_000, "--eval-every": 1},
+                {"--total-timesteps": 1_000_000, "--eval-every": 1},
                 "250 epochs of 4 episodes x 1000 steps (the script's default length), 5 seeds",
             ),
         },
     ),
     "fig6": Experiment(
-        title="Fig. 6: HalfCheetah-v5 at nu=0.2, control variate and eta",
-        env_id="HalfCheetah-v5",
+        title="Fig. 6: PPGI at nu=0.2 on HalfCheetah-v5 and Ant-v5, control variate x eta",
+        env_ids=("HalfCheetah-v5", "Ant-v5"),
         metric="eval/episodic_return",
         runs={
             "no CV, random": ("ppgi.py", {"--nu": 0.2}),
@@ -148,43 +153,68 @@ EXPERIMENTS = {
             "no CV, recent": ("ppgi.py", {"--nu": 0.2, "--eta": "recent"}),
             "CV, recent": ("ppgi_cv.py", {"--nu": 0.2, "--eta": "recent"}),
         },
-        only={"CV, recent": ("full",)},
         panels={
-            "Fig. 6a: control variate (eta random)": ["no CV, random", "CV, random"],
-            "Fig. 6a: eta random against recent": ["no CV, random", "no CV, recent", "CV, random", "CV, recent"],
+            "Fig. 6a: HalfCheetah-v5": (
+                "HalfCheetah-v5",
+                ["no CV, random", "CV, random", "no CV, recent", "CV, recent"],
+            ),
+            "Fig. 6b: Ant-v5": ("Ant-v5", ["no CV, random", "CV, random", "no CV, recent", "CV, recent"]),
         },
         budgets={
             "small": Budget(
-                (1, 2),
-                {"--env-id": "HalfCheetah-v5", "--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5},
-                "as fig5 small but 2 seeds; CV with recent sampling left out (to fit the machine)",
+                (1, 2, 3),
+                {"--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5},
+                "as fig5 small",
             ),
             "full": Budget(
                 (1, 2, 3, 4, 5),
-                {"--env-id": "HalfCheetah-v5", "--total-timesteps": 1_000_000, "--eval-every": 1},
+                {"--total-timesteps": 1_000_000, "--eval-every": 1},
                 "as fig5 full, M = 4000, 5 seeds",
             ),
         },
     ),
+    # Not a thesis figure: the two orders of the control variate's advantage (Eq. 35; ppgi_cv.py --cv-order).
+    # The default order's runs are fig6's "CV, random" (the same command).
+    "cv_order": Experiment(
+        title="ppgi_cv.py on HalfCheetah-v5 at nu=0.2: normalise A_hat then subtract A_w, or subtract then normalise",
+        env_ids=("HalfCheetah-v5",),
+        metric="eval/episodic_return",
+        runs={
+            "normalise-then-subtract (default)": ("ppgi_cv.py", {"--nu": 0.2}),
+            "subtract-then-normalise": ("ppgi_cv.py", {"--nu": 0.2, "--cv-order": "subtract-then-normalise"}),
+        },
+        panels={
+            "--cv-order on HalfCheetah-v5": (
+                "HalfCheetah-v5",
+                ["normalise-then-subtract (default)", "subtract-then-normalise"],
+            )
+        },
+        budgets={
+            "small": Budget(
+                (1, 2, 3), {"--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5}, "as fig5 small"
+            ),
+            "full": Budget((1, 2, 3, 4, 5), {"--total-timesteps": 1_000_000, "--eval-every": 1}, "as fig5 full"),
+        },
+    ),
     "fig12": Experiment(
         title="Fig. 12b / 11b: hindsight PPGI on FetchPush-v4, nu=0.8 against nu=1 (batch 1024 x 4 workers)",
-        env_id="FetchPush-v4",
+        env_ids=("FetchPush-v4",),
         metric="eval/success_rate",
         threshold=0.5,
         runs={
             "nu=0.8": ("ppgi_her.py", {"--nu": 0.8, **_SNAPSHOTS}),  # its seed 1 is fig10's run
             "nu=1": ("ppgi_her.py", {"--nu": 1.0}),
         },
-        panels={"Fig. 12b / 11b: FetchPush-v4, batch 4096": ["nu=0.8", "nu=1"]},
+        panels={"Fig. 12b / 11b: FetchPush-v4, batch 4096": ("FetchPush-v4", ["nu=0.8", "nu=1"])},
         budgets={
             "small": Budget(
                 (1, 2),
-                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000, "--batch-size": 4096, **_FETCH_SMALL},
+                {"--total-timesteps": 40_000, "--batch-size": 4096, **_FETCH_SMALL},
                 "10 episodes x 4 cycles per epoch, 40k steps (thesis: 1000 epochs of 40k), 2 seeds",
             ),
             "full": Budget(
                 (1, 2, 3),
-                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000_000, "--batch-size": 4096},
+                {"--total-timesteps": 40_000_000, "--batch-size": 4096},
                 "thesis: 1000 epochs of 16 cycles x 50 episodes, batch 1024 on each of 4 workers, 3 seeds",
             ),
         },
@@ -192,15 +222,14 @@ EXPERIMENTS = {
     # A toy sweep for the tests and for checking a set-up in seconds (not a thesis figure).
     "smoke": Experiment(
         title="smoke test: InvertedPendulum-v5, tiny budget",
-        env_id="InvertedPendulum-v5",
+        env_ids=("InvertedPendulum-v5",),
         metric="eval/episodic_return",
         runs={"nu=0.2": ("ppgi.py", {"--nu": 0.2})},
-        panels={"smoke": ["nu=0.2"]},
+        panels={"smoke": ("InvertedPendulum-v5", ["nu=0.2"])},
         budgets={
             b: Budget(
                 (1,),
                 {
-                    "--env-id": "InvertedPendulum-v5",
                     "--total-timesteps": 400,
                     "--steps-per-epoch": 200,
                     "--critic-iters": 5,
@@ -222,7 +251,7 @@ EXPERIMENTS = {
     # an epoch of 100 cycles so that snapshots fall after 1400, 1500 and 1600 updates (cycles).
     "fig10": Experiment(
         title="Fig. 10: FetchPush-v4 policies at points of training (models for gripper_paths.py)",
-        env_id="FetchPush-v4",
+        env_ids=("FetchPush-v4",),
         metric="eval/success_rate",
         runs={"FetchPush run": ("ppgi_her.py", {"--nu": 0.8, **_SNAPSHOTS})},
         per_run={
@@ -236,16 +265,16 @@ EXPERIMENTS = {
                 }
             }
         },
-        panels={"Fig. 10 run": ["FetchPush run"]},
+        panels={"Fig. 10 run": ("FetchPush-v4", ["FetchPush run"])},
         budgets={
             "small": Budget(
                 (1,),
-                {"--env-id": "FetchPush-v4", "--total-timesteps": 40_000, "--batch-size": 4096, **_FETCH_SMALL},
+                {"--total-timesteps": 40_000, "--batch-size": 4096, **_FETCH_SMALL},
                 "fig12 small's nu=0.8 seed 1, snapshots every 10k steps (20 updates)",
             ),
             "full": Budget(
                 (1,),
-                {"--env-id": "FetchPush-v4", "--total-timesteps": 4_000_000},
+                {"--total-timesteps": 4_000_000},
                 "nu=1, std 0.6, batch 256 x 4 workers, 1600 cycles of 2500 steps, snapshots every 100 cycles",
             ),
         },
@@ -258,6 +287,7 @@ EXPERIMENTS = {
 class Run:
     experiment: str
     label: str
+    env_id: str
     script: str
     flags: dict
     seed: int
@@ -274,15 +304,16 @@ def make_runs(name, budget, results_dir, seeds=None):
     exp = EXPERIMENTS[name]
     b = exp.budgets[budget]
     runs = []
-    for label, (script, flags) in exp.runs.items():
-        if budget not in exp.only.get(label, (budget,)):
-            continue
-        merged = {**b.flags, **flags, **exp.per_run.get(label, {}).get(budget, {})}
-        key = json.dumps([script, sorted((k, str(v)) for k, v in merged.items())])
-        h = hashlib.sha1(key.encode()).hexdigest()[:10]
-        for seed in seeds or b.seeds:
-            folder = os.path.join(results_dir, "runs", budget, f"{script[:-3]}__{merged['--env-id']}__{h}__s{seed}")
-            runs.append(Run(name, label, script, merged, seed, folder))
+    for env_id in exp.env_ids:
+        for label, (script, flags) in exp.runs.items():
+            if budget not in exp.only.get(label, (budget,)):
+                continue
+            merged = {"--env-id": env_id, **b.flags, **flags, **exp.per_run.get(label, {}).get(budget, {})}
+            key = json.dumps([script, sorted((k, str(v)) for k, v in merged.items())])
+            h = hashlib.sha1(key.encode()).hexdigest()[:10]
+            for seed in seeds or b.seeds:
+                folder = os.path.join(results_dir, "runs", budget, f"{script[:-3]}__{env_id}__{h}__s{seed}")
+                runs.append(Run(name, label, env_id, script, merged, seed, folder))
     return runs
 
 
@@ -474,7 +505,7 @@ def collect(name, budget, results_dir, seeds=None):
                         budget=budget,
                         label=r.label,
                         script=r.script,
-                        env_id=exp.env_id,
+                        env_id=r.env_id,
                         seed=r.seed,
                         global_step=int(p["global_step"]),
                         epoch=int(p["epoch"]),
