@@ -19,9 +19,11 @@ Layout under --results-dir (default benchmarks/results/):
                                                     is one run, e.g. nu = 0.2 of Fig. 5a is Fig. 6's "no CV")
     submitit/<budget>/                              submitit's job files
     <experiment>_<budget>.csv                       one row per run and eval point
-    <experiment>_<budget>_summary.csv               per curve: final, best, first step over a threshold
-    <experiment>_<budget>.png                       mean across seeds with a 95% bootstrap band, one panel
-                                                    per thesis figure
+    <experiment>_<budget>_summary.csv               per task and curve: final, best, first step over a threshold
+    <experiment>_<budget>.png                       IQM across seeds with a 95% stratified bootstrap band
+                                                    (rliable), one panel per thesis figure; with several
+                                                    tasks, one over all (normalised), and a performance
+                                                    profile where the experiment asks for it
 
 Resuming: a run whose progress.csv ends at its budget (and has model.eqx if it was asked to save one) is
 kept and skipped; any other run folder (killed, failed, another budget) is deleted and the run is rerun,
@@ -534,11 +536,11 @@ def write_csv(path, rows):
     os.replace(tmp, path)
 
 
-def curves(rows, label):
-    """steps, (seeds x steps) values over the eval steps all seeds of `label` share, and the seeds."""
+def curves(rows, label, env_id):
+    """steps, (seeds x steps) values over the eval steps all seeds of `label` on `env_id` share, and the seeds."""
     by_seed = {}
     for r in rows:
-        if r["label"] == label:
+        if r["label"] == label and r["env_id"] == env_id:
             by_seed.setdefault(r["seed"], {})[r["global_step"]] = r["value"]
     if not by_seed:
         return None
@@ -547,51 +549,79 @@ def curves(rows, label):
     return np.array(steps), np.array([[by_seed[s][t] for t in steps] for s in seeds]), seeds
 
 
-def bootstrap_ci(vals, n_boot=2000, seed=0):
-    """95% percentile bootstrap interval of the mean across seeds (axis 0), per column."""
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, vals.shape[0], (n_boot, vals.shape[0]))
-    means = vals[idx].mean(1)
-    return np.percentile(means, 2.5, axis=0), np.percentile(means, 97.5, axis=0)
+def task_scores(rows, label, env_ids):
+    """(steps, runs x tasks x steps, seeds) of `label` over the tasks, each task's values scaled to [0, 1] by
+    the lowest and highest value any run of the experiment reached on it (returns of different tasks are not
+    comparable; success rates already are, and are left alone when there is one task). None unless every task
+    has the same seeds and eval steps."""
+    got = [curves(rows, label, e) for e in env_ids]
+    if any(g is None for g in got) or any(g[2] != got[0][2] or not np.array_equal(g[0], got[0][0]) for g in got):
+        return None
+    vals = []
+    for env_id, (_, v, _) in zip(env_ids, got):
+        if len(env_ids) > 1:
+            every = [r["value"] for r in rows if r["env_id"] == env_id]
+            lo, hi = min(every), max(every)
+            v = (v - lo) / (hi - lo if hi > lo else 1.0)
+        vals.append(v)
+    return got[0][0], np.stack(vals, axis=1), got[0][2]
+
+
+def iqm_intervals(scores, reps=2000, seed=0):
+    """rliable (Agarwal et al., 2021): per key, the interquartile mean over runs x tasks at each eval step and its
+    95% stratified bootstrap interval (runs resampled within each task). scores: key -> runs x tasks x steps.
+    Returns key -> (iqm [steps], lo [steps], hi [steps])."""
+    from rliable import library as rly  # noqa: PLC0415 - --list and the runs need no statistics
+    from scipy.stats import trim_mean  # noqa: PLC0415
+
+    def per_step(x):  # rliable's metrics.aggregate_iqm (a 25% trimmed mean over runs x tasks), at every step at once
+        return trim_mean(x.reshape(-1, x.shape[-1]), proportiontocut=0.25, axis=0)
+
+    # rliable's interval estimates draw from NumPy's global generator: seeded, so that a summary is reproducible
+    np.random.seed(seed)
+    point, ci = rly.get_interval_estimates(scores, per_step, reps=reps)
+    return {k: (point[k], ci[k][0], ci[k][1]) for k in scores}
 
 
 def summarise(name, budget, rows, results_dir):
-    """Per curve (mean over seeds): the final value (95% CI), the best and its step, the mean over all eval
-    points (an area under the curve) and over the last quarter of them, the largest drop from the running
-    best; with a threshold, each seed's first step at it and the mean curve's."""
+    """Per task and curve: the final IQM over seeds with its 95% stratified bootstrap interval, the best IQM and
+    its step, the IQM curve's mean over all eval points (an area under the curve) and over the last quarter of
+    them, its largest drop from the running best, each seed's final value; with a threshold, each seed's first
+    step at it. With several tasks, a row per curve over all of them too (normalised scores, task "all")."""
     exp = EXPERIMENTS[name]
     out = []
-    for label in exp.runs:
-        c = curves(rows, label)
-        if c is None:
+    for env_id in (*exp.env_ids, "all") if len(exp.env_ids) > 1 else exp.env_ids:
+        tasks = exp.env_ids if env_id == "all" else (env_id,)
+        scores = {label: task_scores(rows, label, tasks) for label in exp.runs}
+        scores = {k: v for k, v in scores.items() if v is not None}
+        if not scores:
             continue
-        steps, vals, seeds = c
-        mean = vals.mean(0)
-        lo, hi = bootstrap_ci(vals)
-        q = max(1, len(steps) // 4)
-        rec = dict(
-            label=label,
-            seeds=" ".join(map(str, seeds)),
-            last_step=int(steps[-1]),
-            final_mean=round(float(mean[-1]), 3),
-            final_ci_lo=round(float(lo[-1]), 3),
-            final_ci_hi=round(float(hi[-1]), 3),
-            best_mean=round(float(mean.max()), 3),
-            best_step=int(steps[mean.argmax()]),
-            mean_over_run=round(float(mean.mean()), 3),
-            last_quarter_mean=round(float(mean[-q:].mean()), 3),
-            max_drop_from_best=round(float((np.maximum.accumulate(mean) - mean).max()), 3),
-            per_seed_final=" ".join(f"{v:.3g}" for v in vals[:, -1]),
-        )
-        if exp.threshold is not None:
-            firsts = []
-            for row in vals:
-                hit = np.nonzero(row >= exp.threshold)[0]
-                firsts.append(str(int(steps[hit[0]])) if len(hit) else "-")
-            rec[f"first_step_ge_{exp.threshold}"] = " ".join(firsts)
-            hit = np.nonzero(mean >= exp.threshold)[0]
-            rec[f"first_step_mean_ge_{exp.threshold}"] = int(steps[hit[0]]) if len(hit) else "-"
-        out.append(rec)
+        est = iqm_intervals({k: v[1] for k, v in scores.items()})
+        for label, (steps, vals, seeds) in scores.items():
+            iqm, lo, hi = est[label]
+            q = max(1, len(steps) // 4)
+            rec = dict(
+                env_id=env_id,
+                label=label,
+                seeds=" ".join(map(str, seeds)),
+                last_step=int(steps[-1]),
+                final_iqm=round(float(iqm[-1]), 3),
+                final_ci_lo=round(float(lo[-1]), 3),
+                final_ci_hi=round(float(hi[-1]), 3),
+                best_iqm=round(float(iqm.max()), 3),
+                best_step=int(steps[iqm.argmax()]),
+                iqm_over_run=round(float(iqm.mean()), 3),
+                last_quarter_iqm=round(float(iqm[-q:].mean()), 3),
+                max_drop_from_best=round(float((np.maximum.accumulate(iqm) - iqm).max()), 3),
+                per_seed_final=" ".join(f"{v:.3g}" for v in vals[:, :, -1].T.ravel()),
+            )
+            if exp.threshold is not None:
+                firsts = []
+                for row in vals[:, 0]:
+                    hit = np.nonzero(row >= exp.threshold)[0]
+                    firsts.append(str(int(steps[hit[0]])) if len(hit) else "-")
+                rec[f"first_step_ge_{exp.threshold}"] = " ".join(firsts)
+            out.append(rec)
     path = os.path.join(results_dir, f"{name}_{budget}_summary.csv")
     write_csv(path, out)
     for rec in out:
@@ -604,27 +634,46 @@ def plot(name, budget, rows, results_dir):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
+    from rliable import library as rly  # noqa: PLC0415
 
     exp = EXPERIMENTS[name]
-    n = len(exp.panels)
+    panels = [(title, (env_id,), labels) for title, (env_id, labels) in exp.panels.items()]
+    if len(exp.env_ids) > 1:
+        panels.append((f"all {len(exp.env_ids)} tasks (normalised)", exp.env_ids, list(exp.runs)))
+    n = len(panels) + exp.profile
     fig, axes = plt.subplots(1, n, figsize=(max(5.2 * n, 9.5), 3.8), squeeze=False)
     colours = {label: f"C{i}" for i, label in enumerate(exp.runs)}
-    for ax, (title, labels) in zip(axes[0], exp.panels.items()):
-        for label in labels:
-            c = curves(rows, label)
-            if c is None:
-                continue
-            steps, vals, seeds = c
-            lo, hi = bootstrap_ci(vals)
-            ax.plot(steps, vals.mean(0), color=colours[label], label=f"{label} ({len(seeds)} seeds)")
+    for ax, (title, tasks, labels) in zip(axes[0], panels):
+        scores = {label: task_scores(rows, label, tasks) for label in labels}
+        scores = {k: v for k, v in scores.items() if v is not None}
+        est = iqm_intervals({k: v[1] for k, v in scores.items()}) if scores else {}
+        for label, (steps, _, seeds) in scores.items():
+            iqm, lo, hi = est[label]
+            ax.plot(steps, iqm, color=colours[label], label=f"{label} ({len(seeds)} seeds)")
             ax.fill_between(steps, lo, hi, color=colours[label], alpha=0.2, linewidth=0)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("env steps")
-        ax.set_ylabel(exp.metric)
+        ax.set_ylabel(exp.metric if len(tasks) == 1 else "normalised score")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
-    fig.suptitle(f"{exp.title} [{budget} budget; mean, 95% bootstrap CI over seeds]", fontsize=10)
+    if exp.profile:  # the fraction of runs (seeds x tasks) whose final normalised score exceeds tau
+        ax = axes[0][-1]
+        final = {label: task_scores(rows, label, exp.env_ids) for label in exp.runs}
+        final = {k: v[1][..., -1] for k, v in final.items() if v is not None}
+        if final:
+            taus = np.linspace(0.0, 1.0, 41)
+            np.random.seed(0)
+            profiles, cis = rly.create_performance_profile(final, taus, reps=2000)
+            for label in final:
+                ax.plot(taus, profiles[label], color=colours[label], label=label)
+                ax.fill_between(taus, cis[label][0], cis[label][1], color=colours[label], alpha=0.2, linewidth=0)
+            ax.legend(fontsize=8)
+        ax.set_title("performance profile, final eval", fontsize=10)
+        ax.set_xlabel("normalised score tau")
+        ax.set_ylabel("fraction of runs with score > tau")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{exp.title} [{budget} budget; IQM, 95% stratified bootstrap CI over seeds]", fontsize=10)
     fig.tight_layout()
     path = os.path.join(results_dir, f"{name}_{budget}.png")
     fig.savefig(path, dpi=110)

@@ -4,7 +4,9 @@ run whose progress.csv was cut short, and turns bad input into one line and exit
 import csv
 import glob
 import os
+import sys
 
+import numpy as np
 from conftest import ROOT, run_script
 
 SWEEP = os.path.join(ROOT, "benchmarks", "sweep.py")
@@ -24,6 +26,10 @@ def test_sweep_runs_skips_and_reruns(tmp_path):
     assert [int(r["global_step"]) for r in rows] == [200, 400]  # one row per eval point
     assert {r["label"] for r in rows} == {"nu=0.2"} and {r["seed"] for r in rows} == {"1"}
     assert (results / "smoke_small.png").stat().st_size > 0
+    with open(results / "smoke_small_summary.csv", newline="") as f:
+        [summary] = list(csv.DictReader(f))
+    assert summary["env_id"] == "InvertedPendulum-v5" and summary["last_step"] == "400"
+    assert float(summary["final_ci_lo"]) <= float(summary["final_iqm"]) <= float(summary["final_ci_hi"])
 
     # finished: kept and skipped, nothing rerun
     mtime = os.path.getmtime(progress)
@@ -57,3 +63,29 @@ def test_sweep_bad_input_one_line(tmp_path):
         assert p.returncode == 2 and len(lines) == 1, p.stderr
         assert lines[0].startswith("sweep.py: error: ") and message in lines[0], p.stderr
         assert not (tmp_path / "r").exists()
+
+
+def test_task_scores_and_iqm_intervals():
+    """Returns of each task are scaled by the lowest and highest of the experiment on it; the IQM of 4 seeds is
+    the mean of the middle 2, and seeds that agree give an interval of width 0."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import sweep  # noqa: PLC0415
+
+    rows = []
+    for env_id, scale in (("A", 1.0), ("B", 100.0)):
+        for seed in range(4):
+            for step in (10, 20):
+                for label, v in (("spread", seed), ("same", 3.0)):
+                    rows.append(dict(label=label, env_id=env_id, seed=seed, global_step=step, value=scale * v))
+    steps, vals, seeds = sweep.task_scores(rows, "spread", ("A", "B"))
+    assert list(steps) == [10, 20] and seeds == [0, 1, 2, 3] and vals.shape == (4, 2, 2)
+    np.testing.assert_allclose(vals[:, 0, 0], [0, 1 / 3, 2 / 3, 1])
+    np.testing.assert_allclose(vals[:, 0], vals[:, 1])  # task B's scale is gone
+    _, one, _ = sweep.task_scores(rows, "spread", ("B",))  # one task: the raw values
+    np.testing.assert_allclose(one[:, 0, 0], [0, 100, 200, 300])
+    est = sweep.iqm_intervals({"spread": one, "same": sweep.task_scores(rows, "same", ("B",))[1]}, reps=200)
+    iqm, lo, hi = est["spread"]
+    np.testing.assert_allclose(iqm, [150, 150])
+    assert np.all(lo < iqm) and np.all(iqm < hi)
+    np.testing.assert_allclose(np.stack(est["same"]), 300.0)
+    assert sweep.task_scores(rows, "spread", ("A", "missing")) is None
