@@ -550,18 +550,21 @@ def curves(rows, label, env_id):
 
 
 def task_scores(rows, label, env_ids):
-    """(steps, runs x tasks x steps, seeds) of `label` over the tasks, each task's values scaled to [0, 1] by
-    the lowest and highest value any run of the experiment reached on it (returns of different tasks are not
-    comparable; success rates already are, and are left alone when there is one task). None unless every task
-    has the same seeds and eval steps."""
+    """(steps, runs x tasks x steps, seeds) of `label` over the tasks. With several tasks each task's returns
+    are scaled by the range of the final evaluations of all the experiment's runs on it: 0 is the worst run at the
+    end, 1 the best (returns of different tasks are not comparable; the final range, not every eval point's, so
+    that one early collapse does not squash the scale). None unless every task has the same seeds and eval steps."""
     got = [curves(rows, label, e) for e in env_ids]
     if any(g is None for g in got) or any(g[2] != got[0][2] or not np.array_equal(g[0], got[0][0]) for g in got):
         return None
     vals = []
     for env_id, (_, v, _) in zip(env_ids, got):
         if len(env_ids) > 1:
-            every = [r["value"] for r in rows if r["env_id"] == env_id]
-            lo, hi = min(every), max(every)
+            last = {}  # run -> (step, value) of its final evaluation
+            for r in (r for r in rows if r["env_id"] == env_id):
+                key = (r["label"], r["seed"])
+                last[key] = max(last.get(key, (-1, 0.0)), (r["global_step"], r["value"]))
+            lo, hi = min(v for _, v in last.values()), max(v for _, v in last.values())
             v = (v - lo) / (hi - lo if hi > lo else 1.0)
         vals.append(v)
     return got[0][0], np.stack(vals, axis=1), got[0][2]
@@ -641,7 +644,9 @@ def plot(name, budget, rows, results_dir):
     if len(exp.env_ids) > 1:
         panels.append((f"all {len(exp.env_ids)} tasks (normalised)", exp.env_ids, list(exp.runs)))
     n = len(panels) + exp.profile
-    fig, axes = plt.subplots(1, n, figsize=(max(5.2 * n, 9.5), 3.8), squeeze=False)
+    cols = n if n <= 3 else 2
+    fig, axes = plt.subplots(-(-n // cols), cols, figsize=(max(5.2 * cols, 9.5), 3.8 * -(-n // cols)), squeeze=False)
+    axes = axes.reshape(1, -1)
     colours = {label: f"C{i}" for i, label in enumerate(exp.runs)}
     for ax, (title, tasks, labels) in zip(axes[0], panels):
         scores = {label: task_scores(rows, label, tasks) for label in labels}

@@ -66,8 +66,8 @@ def test_sweep_bad_input_one_line(tmp_path):
 
 
 def test_task_scores_and_iqm_intervals():
-    """Returns of each task are scaled by the lowest and highest of the experiment on it; the IQM of 4 seeds is
-    the mean of the middle 2, and seeds that agree give an interval of width 0."""
+    """Returns of each task are scaled by the lowest and highest final return of the experiment on it; the IQM of
+    4 seeds is the mean of the middle 2, and seeds that agree give an interval of width 0."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import sweep  # noqa: PLC0415
 
@@ -75,11 +75,11 @@ def test_task_scores_and_iqm_intervals():
     for env_id, scale in (("A", 1.0), ("B", 100.0)):
         for seed in range(4):
             for step in (10, 20):
-                for label, v in (("spread", seed), ("same", 3.0)):
+                for label, v in (("spread", seed), ("same", 3.0), ("early dip", -50.0 if step == 10 else 1.0)):
                     rows.append(dict(label=label, env_id=env_id, seed=seed, global_step=step, value=scale * v))
     steps, vals, seeds = sweep.task_scores(rows, "spread", ("A", "B"))
     assert list(steps) == [10, 20] and seeds == [0, 1, 2, 3] and vals.shape == (4, 2, 2)
-    np.testing.assert_allclose(vals[:, 0, 0], [0, 1 / 3, 2 / 3, 1])
+    np.testing.assert_allclose(vals[:, 0].T, [[0, 1 / 3, 2 / 3, 1]] * 2)  # the finals span 0..3; the dip is no bound
     np.testing.assert_allclose(vals[:, 0], vals[:, 1])  # task B's scale is gone
     _, one, _ = sweep.task_scores(rows, "spread", ("B",))  # one task: the raw values
     np.testing.assert_allclose(one[:, 0, 0], [0, 100, 200, 300])
