@@ -6,7 +6,8 @@ seeds, for a cluster). Each run is the plain script with flags, run as a subproc
 runs go through submitit (its local executor here, Slurm on a cluster).
 
     python benchmarks/sweep.py fig8 --budget small                  # Fig. 8a/8b, FetchReach-v4
-    python benchmarks/sweep.py fig5 fig6 --budget small             # Fig. 5a, Fig. 6, HalfCheetah-v5
+    python benchmarks/sweep.py fig5 fig6 --budget small             # Fig. 5, Fig. 6, HalfCheetah-v5 and Ant-v5
+    python benchmarks/sweep.py cv_order --budget small              # ppgi_cv.py's two --cv-order, HalfCheetah-v5
     python benchmarks/sweep.py fig12 --budget small                 # Fig. 12b / 11b, FetchPush-v4
     python benchmarks/sweep.py fig10 --budget small                 # models for Fig. 10 (then gripper_paths.py)
     python benchmarks/sweep.py fig8 --budget full --cluster slurm --partition gpu --timeout-min 2880
@@ -96,13 +97,15 @@ EXPERIMENTS = {
         threshold=0.9,
         runs={
             "nu=0 (PPO)": ("ppgi_her.py", {"--nu": 0.0}),
+            "nu=0.2": ("ppgi_her.py", {"--nu": 0.2}),
             "nu=0.4": ("ppgi_her.py", {"--nu": 0.4}),
+            "nu=0.6": ("ppgi_her.py", {"--nu": 0.6}),
             "nu=0.8": ("ppgi_her.py", {"--nu": 0.8}),
             "nu=1": ("ppgi_her.py", {"--nu": 1.0}),
             "nu=1, no HER": ("ppgi_her.py", {"--nu": 1.0, "--no-her": None}),
         },
         panels={
-            "Fig. 8a: with HER": ("FetchReach-v4", ["nu=0 (PPO)", "nu=0.4", "nu=0.8", "nu=1"]),
+            "Fig. 8a: with HER": ("FetchReach-v4", ["nu=0 (PPO)", "nu=0.2", "nu=0.4", "nu=0.6", "nu=0.8", "nu=1"]),
             "Fig. 8b: nu=1 without HER (with HER for reference)": ("FetchReach-v4", ["nu=1", "nu=1, no HER"]),
         },
         budgets={
@@ -210,9 +213,9 @@ EXPERIMENTS = {
         panels={"Fig. 12b / 11b: FetchPush-v4, batch 4096": ("FetchPush-v4", ["nu=0.8", "nu=1"])},
         budgets={
             "small": Budget(
-                (1, 2),
+                (1, 2, 3),
                 {"--total-timesteps": 40_000, "--batch-size": 4096, **_FETCH_SMALL},
-                "10 episodes x 4 cycles per epoch, 40k steps (thesis: 1000 epochs of 40k), 2 seeds",
+                "10 episodes x 4 cycles per epoch, 40k steps (thesis: 1000 epochs of 40k), 3 seeds",
             ),
             "full": Budget(
                 (1, 2, 3),
