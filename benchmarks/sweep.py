@@ -552,62 +552,75 @@ def curves(rows, label, env_id):
     return np.array(steps), np.array([[by_seed[s][t] for t in steps] for s in seeds]), seeds
 
 
-def task_scores(rows, label, env_ids):
+def final_ranges(rows):
+    """env id -> (lowest, highest) final evaluation of the runs on it: the scale of its normalised scores."""
+    last = {}  # (env id, label, seed) -> (step, value) of the run's final evaluation
+    for r in rows:
+        key = (r["env_id"], r["label"], r["seed"])
+        last[key] = max(last.get(key, (-1, 0.0)), (r["global_step"], r["value"]))
+    ranges = {}
+    for (env_id, _, _), (_, v) in last.items():
+        lo, hi = ranges.get(env_id, (v, v))
+        ranges[env_id] = (min(lo, v), max(hi, v))
+    return ranges
+
+
+def task_scores(rows, label, env_ids, ranges=None):
     """(steps, runs x tasks x steps, seeds) of `label` over the tasks. With several tasks each task's returns
-    are scaled by the range of the final evaluations of all the experiment's runs on it: 0 is the worst run at the
-    end, 1 the best (returns of different tasks are not comparable; the final range, not every eval point's, so
-    that one early collapse does not squash the scale). None unless every task has the same seeds and eval steps."""
+    are scaled by the range of the final evaluations of all the experiment's runs on it (`final_ranges`): 0 is the
+    worst run at the end, 1 the best (returns of different tasks are not comparable; the final range, not every
+    eval point's, so that one early collapse does not squash the scale). None unless every task has the same seeds
+    and eval steps."""
     got = [curves(rows, label, e) for e in env_ids]
     if any(g is None for g in got) or any(g[2] != got[0][2] or not np.array_equal(g[0], got[0][0]) for g in got):
         return None
-    vals = []
-    for env_id, (_, v, _) in zip(env_ids, got):
-        if len(env_ids) > 1:
-            last = {}  # run -> (step, value) of its final evaluation
-            for r in (r for r in rows if r["env_id"] == env_id):
-                key = (r["label"], r["seed"])
-                last[key] = max(last.get(key, (-1, 0.0)), (r["global_step"], r["value"]))
-            lo, hi = min(v for _, v in last.values()), max(v for _, v in last.values())
-            v = (v - lo) / (hi - lo if hi > lo else 1.0)
-        vals.append(v)
+    vals = [v for _, v, _ in got]
+    if len(env_ids) > 1:
+        ranges = ranges or final_ranges(rows)
+        vals = [(v - ranges[e][0]) / (np.ptp(ranges[e]) or 1.0) for e, v in zip(env_ids, vals)]
     return got[0][0], np.stack(vals, axis=1), got[0][2]
 
 
-def iqm_intervals(scores, reps=2000, seed=0):
-    """rliable (Agarwal et al., 2021): per key, the interquartile mean over runs x tasks at each eval step and its
-    95% stratified bootstrap interval (runs resampled within each task). scores: key -> runs x tasks x steps.
-    Returns key -> (iqm [steps], lo [steps], hi [steps])."""
+def iqm_interval(scores, reps=2000, seed=0):
+    """rliable (Agarwal et al., 2021): the interquartile mean over runs x tasks at each eval step of `scores`
+    (runs x tasks x steps) and its 95% stratified bootstrap interval (runs resampled within each task).
+    Returns (iqm, lo, hi), each [steps]."""
     from rliable import library as rly  # noqa: PLC0415 - --list and the runs need no statistics
     from scipy.stats import trim_mean  # noqa: PLC0415
 
     def per_step(x):  # rliable's metrics.aggregate_iqm (a 25% trimmed mean over runs x tasks), at every step at once
         return trim_mean(x.reshape(-1, x.shape[-1]), proportiontocut=0.25, axis=0)
 
-    # rliable's interval estimates draw from NumPy's global generator: seeded, so that a summary is reproducible
+    # rliable draws from NumPy's global generator: seeded for each curve, so that its interval does not depend on
+    # which other curves are estimated with it, and a summary row and a plotted band agree
     np.random.seed(seed)
-    point, ci = rly.get_interval_estimates(scores, per_step, reps=reps)
-    return {k: (point[k], ci[k][0], ci[k][1]) for k in scores}
+    point, ci = rly.get_interval_estimates({"x": scores}, per_step, reps=reps)
+    return point["x"], ci["x"][0], ci["x"][1]
 
 
-def summarise(name, budget, rows, results_dir):
+def estimates(exp, rows):
+    """Per group of tasks (each task alone, and all of them where there are several): label -> (steps, scores,
+    seeds, iqm, lo, hi). Computed once, for the summary and the plot."""
+    groups = [(e,) for e in exp.env_ids] + ([exp.env_ids] if len(exp.env_ids) > 1 else [])
+    ranges, out = final_ranges(rows), {}
+    for tasks in groups:
+        scores = {label: task_scores(rows, label, tasks, ranges) for label in exp.runs}
+        out[tasks] = {label: (*sc, *iqm_interval(sc[1])) for label, sc in scores.items() if sc is not None}
+    return out
+
+
+def summarise(name, budget, est, results_dir):
     """Per task and curve: the final IQM over seeds with its 95% stratified bootstrap interval, the best IQM and
     its step, the IQM curve's mean over all eval points (an area under the curve) and over the last quarter of
-    them, its largest drop from the running best, each seed's final value; with a threshold, each seed's first
-    step at it. With several tasks, a row per curve over all of them too (normalised scores, task "all")."""
+    them, its largest drop from the running best, each seed's final value (task by task); with a threshold, each
+    seed's first step at it. With several tasks, a row per curve over all of them too (normalised, task "all")."""
     exp = EXPERIMENTS[name]
     out = []
-    for env_id in (*exp.env_ids, "all") if len(exp.env_ids) > 1 else exp.env_ids:
-        tasks = exp.env_ids if env_id == "all" else (env_id,)
-        scores = {label: task_scores(rows, label, tasks) for label in exp.runs}
-        scores = {k: v for k, v in scores.items() if v is not None}
-        if not scores:
-            continue
-        est = iqm_intervals({k: v[1] for k, v in scores.items()})
-        for label, (steps, vals, seeds) in scores.items():
-            iqm, lo, hi = est[label]
+    for tasks, curves_of in est.items():
+        for label, (steps, vals, seeds, iqm, lo, hi) in curves_of.items():
             q = max(1, len(steps) // 4)
             rec = dict(
-                env_id=env_id,
+                env_id=tasks[0] if len(tasks) == 1 else "all",
                 label=label,
                 seeds=" ".join(map(str, seeds)),
                 last_step=int(steps[-1]),
@@ -635,7 +648,7 @@ def summarise(name, budget, rows, results_dir):
     return out
 
 
-def plot(name, budget, rows, results_dir):
+def plot(name, budget, est, results_dir):
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -652,11 +665,8 @@ def plot(name, budget, rows, results_dir):
     axes = axes.reshape(1, -1)
     colours = {label: f"C{i}" for i, label in enumerate(exp.runs)}
     for ax, (title, tasks, labels) in zip(axes[0], panels):
-        scores = {label: task_scores(rows, label, tasks) for label in labels}
-        scores = {k: v for k, v in scores.items() if v is not None}
-        est = iqm_intervals({k: v[1] for k, v in scores.items()}) if scores else {}
-        for label, (steps, _, seeds) in scores.items():
-            iqm, lo, hi = est[label]
+        for label in (label for label in labels if label in est[tasks]):
+            steps, _, seeds, iqm, lo, hi = est[tasks][label]
             ax.plot(steps, iqm, color=colours[label], label=f"{label} ({len(seeds)} seeds)")
             ax.fill_between(steps, lo, hi, color=colours[label], alpha=0.2, linewidth=0)
         ax.set_title(title, fontsize=10)
@@ -667,8 +677,7 @@ def plot(name, budget, rows, results_dir):
             ax.legend(fontsize=8)
     if exp.profile:  # the fraction of runs (seeds x tasks) whose final normalised score exceeds tau
         ax = axes[0][-1]
-        final = {label: task_scores(rows, label, exp.env_ids) for label in exp.runs}
-        final = {k: v[1][..., -1] for k, v in final.items() if v is not None}
+        final = {label: c[1][..., -1] for label, c in est[exp.env_ids].items()}
         if final:
             taus = np.linspace(0.0, 1.0, 41)
             np.random.seed(0)
@@ -767,8 +776,9 @@ def main(argv=None):
             print(f"{name} {args.budget}: runs took {time.time() - t0:.0f} s", file=sys.stderr)
         rows = collect(name, args.budget, args.results_dir, args.seeds)
         if rows:
-            summarise(name, args.budget, rows, args.results_dir)
-            plot(name, args.budget, rows, args.results_dir)
+            est = estimates(EXPERIMENTS[name], rows)
+            summarise(name, args.budget, est, args.results_dir)
+            plot(name, args.budget, est, args.results_dir)
     if failed:
         print(f"sweep.py: {failed} runs failed", file=sys.stderr)
         return 1

@@ -83,9 +83,10 @@ def test_task_scores_and_iqm_intervals():
     np.testing.assert_allclose(vals[:, 0], vals[:, 1])  # task B's scale is gone
     _, one, _ = sweep.task_scores(rows, "spread", ("B",))  # one task: the raw values
     np.testing.assert_allclose(one[:, 0, 0], [0, 100, 200, 300])
-    est = sweep.iqm_intervals({"spread": one, "same": sweep.task_scores(rows, "same", ("B",))[1]}, reps=200)
-    iqm, lo, hi = est["spread"]
+    iqm, lo, hi = sweep.iqm_interval(one, reps=200)
     np.testing.assert_allclose(iqm, [150, 150])
     assert np.all(lo < iqm) and np.all(iqm < hi)
-    np.testing.assert_allclose(np.stack(est["same"]), 300.0)
+    np.testing.assert_allclose(
+        np.stack(sweep.iqm_interval(sweep.task_scores(rows, "same", ("B",))[1], reps=200)), 300.0
+    )
     assert sweep.task_scores(rows, "spread", ("A", "missing")) is None
