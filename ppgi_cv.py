@@ -103,6 +103,9 @@ class Args:
     """Adam learning rate of the off-policy critic Q_w"""
     polyak: float = 0.999
     """target network w' <- rho w' + (1 - rho) w, after every critic step (DDPG-style; Alg. 2 line 11)"""
+    mix: Literal["sum", "update"] = "sum"
+    """Eq. 36's two terms: `sum`, one loss and one Adam (the thesis); `update`, each term its own Adam and the
+    step (1 - nu) Adam(grad PPO) + b Adam(grad Q), so that nu is each term's share of the step (not in the thesis)"""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy"""
     pi_iters: int = 80
@@ -134,6 +137,11 @@ POSITIVE = """total_timesteps steps_per_epoch buffer_size critic_iters batch_siz
 NON_NEGATIVE, FRACTIONS = ["eval_every", "checkpoint_every"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
 ROUND = "epoch"
 steps_per_round = lambda args: args.steps_per_epoch
+
+
+def cli_defaults(argv) -> Args:
+    """The defaults the command line starts from: the thesis' MuJoCo settings."""
+    return Args()
 
 
 def resolve_args(args: Args) -> Args:
@@ -440,18 +448,30 @@ class OnPolicyBatch(NamedTuple):
     learning_signal: jax.Array  # Alg. 2 lines 13-19: A_hat - A_w with the control variate
 
 
-def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef):
-    """Eq. 36: -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j)). Q_w is not differentiated
-    (only `actor` is), and the Q term reaches the mean network only: log-std does not enter mu."""
+def ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef):
+    """Eq. 36's first term as a loss, -PPO-clip(l), and its diagnostics."""
     logp = actor.log_prob(x, a)
     # nu = 1 has no PPO term: its log-ratio is masked, else exp overflows and 0 * inf is NaN in every gradient.
     # The clamp keeps exp finite for nu < 1 too; ratios past e^20 carry no gradient through PPO's clip anyway.
     ratio = jnp.exp(jnp.clip(jnp.where(nu < 1, logp - logp_old, 0.0), -20.0, 20.0))
     clipped = jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef)
     ppo = jnp.mean(jnp.minimum(ratio * learning_signal, clipped * learning_signal))
-    q = jnp.mean(critic(xq, actor(xq)))
     aux = dict(approx_kl=jnp.mean(logp_old - logp), clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef))
-    return -(1 - nu) * ppo - b * q, aux | dict(ppo_objective=ppo, q_objective=q)
+    return -ppo, aux | dict(ppo_objective=ppo)
+
+
+def q_loss(actor, critic, xq):
+    """Eq. 36's second term as a loss, -mean_j Q_w(s_j, mu_theta(s_j)). Q_w is not differentiated (only `actor`
+    is), and the Q term reaches the mean network only: log-std does not enter mu."""
+    q = jnp.mean(critic(xq, actor(xq)))
+    return -q, dict(q_objective=q)
+
+
+def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef):
+    """Eq. 36 as one loss (--mix sum): -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j))."""
+    ppo, aux = ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef)
+    q, q_aux = q_loss(actor, critic, xq)
+    return (1 - nu) * ppo + b * q, aux | q_aux
 
 
 @eqx.filter_jit
@@ -460,25 +480,51 @@ def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key
     Early stop when approx. KL > 1.5 x target (only if nu < 1)."""
     logp_old = lax.stop_gradient(actor.log_prob(data.obs, data.action))
     params, static = eqx.partition(actor, eqx.is_array)
-    opt, loss_fn = optax.adam(args.policy_lr), eqx.filter_value_and_grad(policy_loss, has_aux=True)
+    opt, grad = optax.adam(args.policy_lr), lambda f: eqx.filter_value_and_grad(f, has_aux=True)
+    ppo_args = (data.obs, data.action, logp_old, data.learning_signal, nu, args.clip_coef)
+    draw = lambda k: buf.data.obs[sample_indices(k, buf, args.policy_batch_size, args.eta == "recent")]
 
     def step(carry, k):
         params, opt_state, stopped = carry
-        xq = buf.data.obs[sample_indices(k, buf, args.policy_batch_size, args.eta == "recent")]
-        batch = (data.obs, data.action, logp_old, data.learning_signal, xq)
-        (loss, aux), grads = loss_fn(eqx.combine(params, static), critic, *batch, nu, b, args.clip_coef)
+        actor, xq = eqx.combine(params, static), draw(k)
+        if args.mix == "sum":  # Eq. 36 as written: one loss, one Adam
+            sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef)
+            (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
+            updates, new_opt_state = opt.update(grads, opt_state, params)
+        else:  # each term its own Adam, their steps mixed by the weights of Eq. 36: Adam's normalisation of the
+            # summed gradient would give the larger term the step, whatever nu says. nu = 0 is PPO's step exactly.
+            (ppo, aux), g_ppo = grad(ppo_loss)(actor, *ppo_args)
+            (q, q_aux), g_q = grad(q_loss)(actor, critic, xq)
+            u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
+            u_q, s_q = opt.update(g_q, opt_state[1], params)
+            updates, new_opt_state = jax.tree.map(lambda u, v: (1 - nu) * u + b * v, u_ppo, u_q), (s_ppo, s_q)
+            loss, aux = (1 - nu) * ppo + b * q, aux | q_aux
         stopped = stopped | ((aux["approx_kl"] > 1.5 * args.target_kl) & (nu < 1))
-        updates, new_opt_state = opt.update(grads, opt_state, params)
         new = (eqx.apply_updates(params, updates), new_opt_state)
         params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), (params, opt_state), new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
 
-    init = (params, opt_state, jnp.array(False))
-    (params, opt_state, _), (loss, aux, active) = lax.scan(step, init, jax.random.split(key, args.pi_iters))
+    keys = jax.random.split(key, args.pi_iters)
+    (params, opt_state, _), (loss, aux, active) = lax.scan(step, (params, opt_state, jnp.array(False)), keys)
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
     stats |= dict(approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)
     return eqx.combine(params, static), opt_state, stats  # approx_kl: the KL that stopped the loop
+
+
+@eqx.filter_jit
+def grad_norms(actor, critic, data: OnPolicyBatch, buf: Buffer, key, nu, args: Args):
+    """Which term of Eq. 36 drives the policy: the norm of each term's gradient on the mean network at theta_k,
+    the Q term's on the policy phase's first draw of M states. A kernel of its own, out of policy_phase's way."""
+    ppo_args = (data.obs, data.action, actor.log_prob(data.obs, data.action), data.learning_signal, nu, args.clip_coef)
+    xq = buf.data.obs[
+        sample_indices(jax.random.split(key, args.pi_iters)[0], buf, args.policy_batch_size, args.eta == "recent")
+    ]
+    g_ppo, _ = eqx.filter_grad(ppo_loss, has_aux=True)(actor, *ppo_args)
+    g_q, _ = eqx.filter_grad(q_loss, has_aux=True)(actor, critic, xq)
+    return {
+        f"grad_norm_{k}": optax.global_norm(eqx.filter(g.mean, eqx.is_array)) for k, g in [("ppo", g_ppo), ("q", g_q)]
+    }
 
 
 # ---------------------------------------------------------------- on-policy critic V_u (Alg. 2 line 22, Eq. 32)
@@ -534,7 +580,8 @@ def train(args: Args, run):
     key, model_key = jax.random.split(jax.random.PRNGKey(args.seed))
     actor, critic, value = build_models(obs_dim, act_dim, args.policy_std, model_key)
     init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # the kernels' Adam states
-    opts = init(args.policy_lr, actor), init(args.critic_lr, critic), init(args.vf_lr, value)
+    actor_opt = init(args.policy_lr, actor) if args.mix == "sum" else (init(args.policy_lr, actor),) * 2  # a term each
+    opts = actor_opt, init(args.critic_lr, critic), init(args.vf_lr, value)
     L = Learner(actor, critic, critic, value, *opts, key)  # the target critic starts as Q_w
     buf = buffer_init(args.buffer_size, obs_dim, act_dim)  # allocated in full: it never grows
     mib = sum(x.nbytes for x in buf.data) / 2**20
@@ -573,7 +620,9 @@ def train(args: Args, run):
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
         b = jnp.float32(1.0)  # with the control variate the Q term's weight is 1 (Alg. 2 line 16)
-        actor, opt, pstats = policy_phase(L.actor, L.actor_opt, L.critic, data, buf, kp, nu_j, b, args)
+        pstats = grad_norms(L.actor, L.critic, data, buf, kp, nu_j, args)  # at theta_k
+        actor, opt, stats = policy_phase(L.actor, L.actor_opt, L.critic, data, buf, kp, nu_j, b, args)
+        pstats |= stats
         L = L._replace(actor=actor, actor_opt=opt)
         clock.append(time.time())
 
@@ -610,7 +659,7 @@ def train(args: Args, run):
 
 # ---- run plumbing: nothing below this line changes what is learned ----
 # The same text in all three scripts. It reaches the algorithm only through Args, POSITIVE, NON_NEGATIVE, FRACTIONS,
-# ROUND, steps_per_round, resolve_env_id, resolve_args, make_env, model_like, evaluate_model and train.
+# ROUND, steps_per_round, cli_defaults, resolve_env_id, resolve_args, make_env, model_like, evaluate_model and train.
 SCRIPT, CHECKPOINT = os.path.basename(__file__), "checkpoint.ckpt"  # a renamed copy reports its own name
 SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU rendering costs ~25 ms a frame at 240
 SHOWN = ("charts/episodic_return", "charts/success_rate", "eval/episodic_return", "eval/success_rate", "charts/nu")
@@ -894,7 +943,7 @@ def evaluate_saved(args: Args):
 
 
 def main():
-    args = tyro.cli(Args)
+    args = tyro.cli(Args, default=cli_defaults(sys.argv[1:]))
     try:
         if args.eval_model:
             return evaluate_saved(args)

@@ -52,8 +52,8 @@ class Args:
     """seed of the experiment (envs, sampling and network initialisation)"""
     env_id: str = "FetchPush-v4"
     """a gymnasium-robotics goal task: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide (-v2/-v3 run as -v4)"""
-    total_timesteps: int = 2_000_000
-    """total environment steps of training (whole cycles: rounded down to a multiple of one cycle)"""
+    total_timesteps: int | None = None
+    """total env steps of training, rounded down to whole cycles; default 600k (FetchReach 20k), thesis 2M"""
     num_envs: int | None = None
     """env processes stepped in parallel; default: the largest divisor of episodes-per-cycle <= CPU count"""
     save_model: bool = False
@@ -74,6 +74,10 @@ class Args:
     """the W&B project"""
     wandb_entity: str | None = None
     """the W&B team or user; default: yours"""
+
+    thesis_settings: bool = False
+    """the thesis' own settings (Sec. 5.3, 6.3, A.3, its 4 MPI workers as one learner) as the defaults: 50-episode
+    cycles, batch 4096 (FetchReach 1024), the summed loss, replay 4e6; flags given beside it still win"""
 
     # Algorithm 2 / Sec. 5.3
     nu: float | None = None
@@ -96,24 +100,27 @@ class Args:
     """discount factor"""
     gae_lambda: float = 0.95
     """GAE lambda (thesis A.3; the original HER code used 0.97)"""
-    episodes_per_cycle: int = 50
-    """episodes E collected per cycle (Sec. 5.3: 50 x 50 steps = 2500 transitions for PPO)"""
+    episodes_per_cycle: int = 2
+    """episodes E collected per cycle (measured here; the thesis' Sec. 5.3 has 50 x 50 steps = 2500 for PPO)"""
     cycles_per_epoch: int | None = None
-    """cycles per epoch (evaluation every epoch); default 10 for FetchReach (Fig. 8), 16 otherwise"""
+    """cycles per epoch (evaluation every epoch); default: an epoch of 10k steps (FetchReach 2k); thesis 16 (10)"""
     buffer_size: int = 1_000_000
-    """replay buffer capacity in transitions"""
+    """replay buffer capacity in transitions (the thesis' 4 workers held 4 x 1e6)"""
     critic_iters: int = 40
     """critic minibatch steps per cycle (Sec. 5.3; Appendix A.3 says 80, the original code used 40)"""
     batch_size: int | None = None
-    """batch N (critic) = M (Q term); default 1024 FetchReach, 4096 else: 4 MPI workers x 256 / 1024 (Sec. 6.3.3)"""
+    """batch N (critic) = M (Q term); default 1024; thesis 4096, FetchReach 1024: 4 MPI workers x 1024 / 256"""
     critic_lr: float = 1e-3
     """Adam learning rate of the off-policy critic Q_w"""
     polyak: float = 0.95
     """target network w' <- rho w' + (1 - rho) w, once per cycle (Alg. 2 line 11)"""
-    clip_target: bool = False
-    """clip the critic target to [-1/(1-gamma), 0] (not in the thesis; off by default)"""
-    action_l2: float = 0.0
-    """C * mean(mu^2) over the Q-term states, added to the policy loss: DDPG+HER's action penalty (not in the thesis)"""
+    clip_target: bool = True
+    """clip the critic target to [-1/(1-gamma), 0], as DDPG+HER clips its returns (not in the thesis)"""
+    action_l2: float = 1.0
+    """C * mean(mu^2) over the Q-term states, in the Q term's loss: DDPG+HER's action penalty (not in the thesis)"""
+    mix: Literal["sum", "update"] = "update"
+    """Eq. 36's two terms: `sum`, one loss and one Adam (the thesis); `update`, each term its own Adam and the
+    step (1 - nu) Adam(grad PPO) + nu Adam(grad Q), so that nu is each term's share of the step (not in the thesis)"""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy"""
     pi_iters: int = 40
@@ -128,9 +135,9 @@ class Args:
     """full-batch V steps per cycle (the original HER code used 40; Appendix A.3 says 80)"""
     policy_std: float = 0.4
     """initial std of the Gaussian policy (Sec. 6.3.3 found 0.4 best; the original code started at exp(-0.9))"""
-    strong_exploration: bool = False
+    strong_exploration: bool = True
     """Appendix A.5: with probability 0.2 a uniform random action, else a Gaussian sample with std 0.6"""
-    n_eval_episodes: int = 10
+    n_eval_episodes: int = 20
     """evaluation episodes with the deterministic mean action, every epoch and at the end"""
 
 
@@ -140,6 +147,16 @@ POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_ite
 NON_NEGATIVE, FRACTIONS = ["her_k", "checkpoint_every", "action_l2"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
 ROUND = "cycle"
 steps_per_round = lambda args: args.episodes_per_cycle * gym.spec(args.env_id).max_episode_steps
+# The thesis' hindsight settings (Sec. 5.3, 6.3, A.3: 4 workers of 12 episodes ~ 50, each with 1e6 transitions).
+# The defaults differ where measured on FetchPush at nu = 0.8: they reach 0.9 in ~200k steps where these
+# settings stay at chance through 4M (the thesis' Table 2: at most 0.23 after 100 epochs).
+THESIS_SETTINGS = dict(episodes_per_cycle=50, buffer_size=4_000_000, clip_target=False, action_l2=0.0, mix="sum")
+THESIS_SETTINGS |= dict(strong_exploration=False, n_eval_episodes=10, thesis_settings=True)
+
+
+def cli_defaults(argv) -> Args:
+    """The defaults the command line starts from: --thesis-settings swaps in the thesis' own."""
+    return replace(Args(), **THESIS_SETTINGS) if "--thesis-settings" in argv else Args()
 
 
 def resolve_args(args: Args) -> Args:
@@ -147,17 +164,22 @@ def resolve_args(args: Args) -> Args:
     env_id = resolve_env_id(args.env_id)
     reach, E, T = env_id.startswith("FetchReach"), args.episodes_per_cycle, gym.spec(env_id).max_episode_steps
     num_envs = args.num_envs or max(d for d in range(1, min(E, os.cpu_count() or 1) + 1) if E % d == 0)
+    if args.thesis_settings:  # batch: 4 MPI workers x 256 / 1024 (Sec. 6.3.3); epochs of 10 / 16 cycles
+        batch_size, cycles, total = (1024, 10, 2_000_000) if reach else (4096, 16, 2_000_000)
+    else:  # an evaluation every 2k / 10k steps; budgets that hold a learnt policy for 300k+ steps (Push)
+        batch_size, cycles, total = 1024, (2000 if reach else 10_000) // (E * T) or 1, (20_000 if reach else 600_000)
+    total = args.total_timesteps or total
     for bad, msg in [
         (args.clip_target and args.gamma >= 1, "--clip-target needs --gamma below 1"),
         (E % num_envs, f"--episodes-per-cycle ({E}) must be a multiple of --num-envs ({num_envs})"),
-        (args.total_timesteps < E * T, f"--total-timesteps {args.total_timesteps} is below one cycle ({E * T} steps)"),
+        (total < E * T, f"--total-timesteps {total} is below one cycle ({E * T} steps)"),
         (args.buffer_size < E * T, f"--buffer-size {args.buffer_size} must hold one cycle ({E * T} transitions)"),
     ]:
         if bad:
             raise UsageError(msg)
-    nu, batch_size, cycles = (0.4, 1024, 10) if reach else (0.8, 4096, 16)
     defaults = dict(batch_size=args.batch_size or batch_size, cycles_per_epoch=args.cycles_per_epoch or cycles)
-    return replace(args, env_id=env_id, num_envs=num_envs, nu=nu if args.nu is None else args.nu, **defaults)
+    defaults |= dict(total_timesteps=total, nu=(0.4 if reach else 0.8) if args.nu is None else args.nu)  # Fig. 8a, 12
+    return replace(args, env_id=env_id, num_envs=num_envs, **defaults)
 
 
 # ---------------------------------------------------------------- the env
@@ -495,19 +517,31 @@ class OnPolicyBatch(NamedTuple):
     learning_signal: jax.Array  # Alg. 2 lines 13-19: A_hat without the control variate
 
 
-def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef, action_l2=0.0):
-    """Eq. 36: -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j)) [+ action_l2 * mean_j mu_theta(s_j)^2].
-    Q_w is not differentiated (only `actor` is), and the Q term reaches the mean network only."""
+def ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef):
+    """Eq. 36's first term as a loss, -PPO-clip(l), and its diagnostics."""
     logp = actor.log_prob(x, a)
     # nu = 1 has no PPO term: its log-ratio is masked, else exp overflows and 0 * inf is NaN in every gradient.
     # The clamp keeps exp finite for nu < 1 too; ratios past e^20 carry no gradient through PPO's clip anyway.
     ratio = jnp.exp(jnp.clip(jnp.where(nu < 1, logp - logp_old, 0.0), -20.0, 20.0))
     clipped = jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef)
     ppo = jnp.mean(jnp.minimum(ratio * learning_signal, clipped * learning_signal))
-    mu_q = actor(xq)
-    q = jnp.mean(critic(xq, mu_q))
     aux = dict(approx_kl=jnp.mean(logp_old - logp), clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef))
-    return -(1 - nu) * ppo - b * q + action_l2 * jnp.mean(mu_q**2), aux | dict(ppo_objective=ppo, q_objective=q)
+    return -ppo, aux | dict(ppo_objective=ppo)
+
+
+def q_loss(actor, critic, xq, action_l2=0.0):
+    """Eq. 36's second term as a loss, -mean_j Q_w(s_j, mu_theta(s_j)) [+ action_l2 * mean_j mu_theta(s_j)^2].
+    Q_w is not differentiated (only `actor` is), and the Q term reaches the mean network only."""
+    mu = actor(xq)
+    q = jnp.mean(critic(xq, mu))
+    return -q + action_l2 * jnp.mean(mu**2), dict(q_objective=q)
+
+
+def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef, action_l2=0.0):
+    """Eq. 36 as one loss (--mix sum): -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j))."""
+    ppo, aux = ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef)
+    q, q_aux = q_loss(actor, critic, xq, action_l2)
+    return (1 - nu) * ppo + b * q, aux | q_aux
 
 
 @eqx.filter_jit
@@ -518,14 +552,26 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     # pi_theta_k is evaluated here with the normaliser of this update, so the first ratio is exactly 1.
     logp_old = lax.stop_gradient(actor.log_prob(x, data.action))
     params, static = eqx.partition(actor, eqx.is_array)
-    opt, loss_fn = optax.adam(args.policy_lr), eqx.filter_value_and_grad(policy_loss, has_aux=True)
+    opt, grad = optax.adam(args.policy_lr), lambda f: eqx.filter_value_and_grad(f, has_aux=True)
+    ppo_args = (x, data.action, logp_old, data.learning_signal, nu, args.clip_coef)
 
     def step(carry, qs):
         params, opt_state, stopped = carry
-        batch = (x, data.action, logp_old, data.learning_signal, net_input(norm, *qs))
-        (loss, aux), grads = loss_fn(eqx.combine(params, static), critic, *batch, nu, b, args.clip_coef, args.action_l2)
+        actor, xq = eqx.combine(params, static), net_input(norm, *qs)
+        if args.mix == "sum":  # Eq. 36 as written: one loss, one Adam
+            sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef, args.action_l2)
+            (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
+            updates, new_opt_state = opt.update(grads, opt_state, params)
+        else:  # each term its own Adam, their steps mixed by the weights of Eq. 36: Adam's normalisation of the
+            # summed gradient would give the larger term the step (on sparse rewards the unit-scale PPO noise),
+            # whatever nu says. nu = 0 is PPO's step exactly, nu = 1 the Q term's.
+            (ppo, aux), g_ppo = grad(ppo_loss)(actor, *ppo_args)
+            (q, q_aux), g_q = grad(q_loss)(actor, critic, xq, args.action_l2)
+            u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
+            u_q, s_q = opt.update(g_q, opt_state[1], params)
+            updates, new_opt_state = jax.tree.map(lambda u, v: (1 - nu) * u + b * v, u_ppo, u_q), (s_ppo, s_q)
+            loss, aux = (1 - nu) * ppo + b * q, aux | q_aux
         stopped = stopped | ((aux["approx_kl"] > args.target_kl) & (nu < 1))
-        updates, new_opt_state = opt.update(grads, opt_state, params)
         new = (eqx.apply_updates(params, updates), new_opt_state)
         params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), (params, opt_state), new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
@@ -535,6 +581,19 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
     stats |= dict(approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)
     return eqx.combine(params, static), opt_state, stats  # approx_kl: the KL that stopped the loop
+
+
+@eqx.filter_jit
+def grad_norms(actor, critic, norm, data: OnPolicyBatch, q_obs, q_goal, nu, args: Args):
+    """Which term of Eq. 36 drives the policy: the norm of each term's gradient on the mean network at theta_k,
+    the Q term's on the policy phase's first draw of M states. A kernel of its own, out of policy_phase's way."""
+    x = net_input(norm, data.obs, data.goal)
+    ppo_args = (x, data.action, actor.log_prob(x, data.action), data.learning_signal, nu, args.clip_coef)
+    g_ppo, _ = eqx.filter_grad(ppo_loss, has_aux=True)(actor, *ppo_args)
+    g_q, _ = eqx.filter_grad(q_loss, has_aux=True)(actor, critic, net_input(norm, q_obs, q_goal), args.action_l2)
+    return {
+        f"grad_norm_{k}": optax.global_norm(eqx.filter(g.mean, eqx.is_array)) for k, g in [("ppo", g_ppo), ("q", g_q)]
+    }
 
 
 # ---------------------------------------------------------------- on-policy critic V_u (Alg. 2 line 22, Eq. 32)
@@ -591,7 +650,8 @@ def train(args: Args, run):
     (obs_dim, goal_dim), act_dim = env_dims(envs.single_observation_space), envs.single_action_space.shape[0]
     actor, critic, value = build_models(obs_dim, goal_dim, act_dim, args.policy_std, jax.random.PRNGKey(args.seed))
     init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # the kernels' Adam states
-    opts = init(args.policy_lr, actor), init(args.critic_lr, critic), init(args.vf_lr, value)
+    actor_opt = init(args.policy_lr, actor) if args.mix == "sum" else (init(args.policy_lr, actor),) * 2  # a term each
+    opts = actor_opt, init(args.critic_lr, critic), init(args.vf_lr, value)
     L = Learner(actor, critic, critic, value, *opts, RunningStats.init(obs_dim), RunningStats.init(goal_dim))
     buf = buffer_init(args.buffer_size // T, T, obs_dim, goal_dim, act_dim)  # allocated in full: it never grows
     mib, capacity = sum(x.nbytes for x in buf[:5]) / 2**20, len(buf.rewards)
@@ -634,7 +694,9 @@ def train(args: Args, run):
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
         q = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, compute_reward, args.eta == "recent")
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
-        actor, opt, pstats = policy_phase(L.actor, L.actor_opt, L.critic, norm, data, q.obs, q.goal, nu_j, nu_j, args)
+        pstats = grad_norms(L.actor, L.critic, norm, data, q.obs[0], q.goal[0], nu_j, args)  # at theta_k
+        actor, opt, stats = policy_phase(L.actor, L.actor_opt, L.critic, norm, data, q.obs, q.goal, nu_j, nu_j, args)
+        pstats |= stats
         L = L._replace(actor=actor, actor_opt=opt)
         clock.append(time.time())
 
@@ -672,7 +734,7 @@ def train(args: Args, run):
 
 # ---- run plumbing: nothing below this line changes what is learned ----
 # The same text in all three scripts. It reaches the algorithm only through Args, POSITIVE, NON_NEGATIVE, FRACTIONS,
-# ROUND, steps_per_round, resolve_env_id, resolve_args, make_env, model_like, evaluate_model and train.
+# ROUND, steps_per_round, cli_defaults, resolve_env_id, resolve_args, make_env, model_like, evaluate_model and train.
 SCRIPT, CHECKPOINT = os.path.basename(__file__), "checkpoint.ckpt"  # a renamed copy reports its own name
 SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU rendering costs ~25 ms a frame at 240
 SHOWN = ("charts/episodic_return", "charts/success_rate", "eval/episodic_return", "eval/success_rate", "charts/nu")
@@ -956,7 +1018,7 @@ def evaluate_saved(args: Args):
 
 
 def main():
-    args = tyro.cli(Args)
+    args = tyro.cli(Args, default=cli_defaults(sys.argv[1:]))
     try:
         if args.eval_model:
             return evaluate_saved(args)
