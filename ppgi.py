@@ -494,7 +494,7 @@ def grad_norms(actor, critic, data: OnPolicyBatch, buf: Buffer, key, nu, args: A
     g_ppo, _ = eqx.filter_grad(ppo_loss, has_aux=True)(actor, *ppo_args)
     g_q, _ = eqx.filter_grad(q_loss, has_aux=True)(actor, critic, xq)
     return {
-        f"grad_norm_{k}": optax.global_norm(eqx.filter(g.mean, eqx.is_array)) for k, g in [("ppo", g_ppo), ("q", g_q)]
+        f"grad_norm_{k}": optax.tree.norm(eqx.filter(g.mean, eqx.is_array)) for k, g in [("ppo", g_ppo), ("q", g_q)]
     }
 
 

@@ -592,7 +592,7 @@ def grad_norms(actor, critic, norm, data: OnPolicyBatch, q_obs, q_goal, nu, args
     g_ppo, _ = eqx.filter_grad(ppo_loss, has_aux=True)(actor, *ppo_args)
     g_q, _ = eqx.filter_grad(q_loss, has_aux=True)(actor, critic, net_input(norm, q_obs, q_goal), args.action_l2)
     return {
-        f"grad_norm_{k}": optax.global_norm(eqx.filter(g.mean, eqx.is_array)) for k, g in [("ppo", g_ppo), ("q", g_q)]
+        f"grad_norm_{k}": optax.tree.norm(eqx.filter(g.mean, eqx.is_array)) for k, g in [("ppo", g_ppo), ("q", g_q)]
     }
 
 

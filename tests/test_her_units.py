@@ -208,14 +208,18 @@ def test_q_term_does_not_move_log_std():
     assert float(jnp.abs(flat(g.mean)).max()) > 0
 
 
-def run_policy_phase(seed, iters, lr, nu):
+def run_policy_phase(seed, iters, lr, nu, mix="sum"):
     """One policy phase on random data; returns (actor, critic, norm, q_obs, q_goal, x, a, new actor, stats)."""
     actor, critic, _, x, a, lp, adv, xq = setup_loss(seed)
     norm = (H.RunningStats.init(OD).params(), H.RunningStats.init(GD).params())
     obs, goal = np.asarray(x[:, :OD]), np.asarray(x[:, OD:])
     data = H.OnPolicyBatch(obs, goal, np.asarray(a), np.asarray(adv))
     q_obs, q_goal = np.repeat(obs[None, :32], iters, 0), np.repeat(goal[None, :32], iters, 0)
-    args, opt_state = H.Args(policy_lr=lr), H.optax.adam(lr).init(H.eqx.filter(actor, H.eqx.is_array))
+    args, opt_state = (
+        H.Args(policy_lr=lr, mix=mix, action_l2=0.0),
+        H.optax.adam(lr).init(H.eqx.filter(actor, H.eqx.is_array)),
+    )
+    opt_state = opt_state if mix == "sum" else (opt_state, opt_state)
     new_actor, _, stats = H.policy_phase(
         actor, opt_state, critic, norm, data, q_obs, q_goal, jnp.float32(nu), jnp.float32(nu), args
     )
