@@ -163,14 +163,16 @@ def resolve_env_id(env_id: str) -> str:
     """Map older versions of the thesis' tasks to -v5 (v2/v3 need mujoco-py, which does not install)."""
     m = re.fullmatch(r"(HalfCheetah|Ant|Hopper|Walker2d|Reacher|Inverted(?:Double)?Pendulum)-v(\d+)", env_id)
     if m and int(m.group(2)) < 5:
-        print(f"notice: {env_id} runs as {m.group(1)}-v5 (the maintained MuJoCo-bindings version)", file=sys.stderr)
+        NOTICES.append(f"notice: {env_id} runs as {m.group(1)}-v5 (the maintained MuJoCo-bindings version)")
         env_id = f"{m.group(1)}-v5"
     if env_id.startswith(("Fetch", "HandManipulate", "HandReach")):
         raise UsageError(f"{env_id} is a goal task; use ppgi_her.py for goal tasks (hindsight PPGI)")
     module = env_id.split(":")[0] + ":" if ":" in env_id else ""  # gymnasium's "module:Env-v0": your own env
     try:
-        env = gym.make(env_id)  # imports `module`, which registers the env
-        spec = gym.spec(env_id[len(module) :])
+        with warnings.catch_warnings():  # gymnasium's "Using Hopper-v5" for a bare name, which is refused below
+            warnings.simplefilter("ignore")
+            env = gym.make(env_id)  # imports `module`, which registers the env
+            spec = gym.spec(env_id[len(module) :])
     except gym.error.Error as e:
         raise UsageError(f"unknown env id {env_id!r}: {e}") from None
     except ImportError as e:
@@ -181,6 +183,8 @@ def resolve_env_id(env_id: str) -> str:
         raise UsageError(f"{env_id} has dict (goal) observations; use ppgi_her.py for goal tasks")
     if not (isinstance(space, box) and len(space.shape) == 1 and isinstance(env.action_space, box)):
         raise UsageError(f"{env_id} needs a flat Box observation and a Box action space")
+    if not isinstance(getattr(env.unwrapped, "data", None), mujoco.MjData):  # what Resumable checkpoints
+        raise UsageError(f"{env_id} is not a MuJoCo env: this script's checkpoints hold MuJoCo's simulator state")
     return module + spec.id  # the module stays: a resumed run or --eval-model imports it again
 
 
@@ -665,6 +669,9 @@ SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU render
 SHOWN = ("charts/episodic_return", "charts/success_rate", "eval/episodic_return", "eval/success_rate", "charts/nu")
 
 
+NOTICES = []  # what check_args would tell (an env id that runs as another): printed once the run starts
+
+
 class UsageError(Exception): ...  # bad input: one line on stderr and exit code 2, with nothing written
 
 
@@ -700,11 +707,18 @@ def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
 
 def check_args(args: Args) -> Args:
     """The range tables, the script's own checks and defaults (resolve_args), then what the extras need."""
+    NOTICES.clear()
     ranges = {"positive": lambda v: v > 0, ">= 0": lambda v: v >= 0, "in [0, 1]": lambda v: 0 <= v <= 1}
     for names, what in (POSITIVE, "positive"), (NON_NEGATIVE, ">= 0"), (FRACTIONS, "in [0, 1]"):
         for name, v in ((name, getattr(args, name)) for name in names):
-            if v is not None and not ranges[what](v):
-                raise UsageError(f"--{name.replace('_', '-')} must be {what}, got {v}")
+            if v is not None and not (math.isfinite(v) and ranges[what](v)):  # inf is no size, nan no fraction
+                raise UsageError(f"--{name.replace('_', '-')} must be {what} and finite, got {v}")
+    if not 0 <= args.seed < 2**32:  # JAX keys hold 32 bits: larger seeds would collide
+        raise UsageError(f"--seed must be in [0, 2^32), got {args.seed}")
+    if not re.fullmatch(r"[\w.+-]{1,64}", args.exp_name) or set(args.exp_name) == {"."}:  # one folder name
+        raise UsageError(
+            f"--exp-name must be 1-64 letters, digits or ._+- (it names the run folder), got {args.exp_name!r}"
+        )
     args = resolve_args(args)
     if args.capture_video:  # render a frame and load the encoder in a forked child: EGL made here would hang the envs
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL (a GPU, or Mesa's CPU renderer); or osmesa
@@ -721,6 +735,7 @@ def check_args(args: Args) -> Args:
 
 
 def render_check(env_id, conn):
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 2)  # a failed GL context's __del__ noise; the error goes through conn
     try:
         with make_env(env_id, render=True)() as env:
             env.reset(seed=0)
@@ -793,7 +808,7 @@ class Run(contextlib.ExitStack):
         self.csv = self.enter_context(open(csv_path, "a" if s else "w", newline=""))
         text = f"{a.env_id}: {total_steps // self.per_round} {ROUND}s x {self.per_round} steps, {a.num_envs} envs"
         text += f", nu={a.nu}, run folder {self.dir}" + (f", resumed at step {self.step}" if s else "")
-        print(text, file=sys.stderr)
+        print(*NOTICES, text, sep="\n", file=sys.stderr)  # the notices of check_args, now that the run starts
         self.bar = self.enter_context(tqdm(total=total_steps, initial=self.step, disable=not sys.stderr.isatty()))
         for sig in SIGNALS:
             self.callback(signal.signal, sig, signal.signal(sig, self.on_signal))
@@ -944,8 +959,18 @@ def evaluate_saved(args: Args):
 
 def main():
     args = tyro.cli(Args, default=cli_defaults(sys.argv[1:]))
+    given = [a.split("=")[0] for a in sys.argv[1:] if a.startswith("--")]
     try:
+        for flag in (
+            f for f in ("--eval-model", "--resume") if f in given and getattr(args, f[2:].replace("-", "_")) is None
+        ):
+            raise UsageError(f"{flag} needs a path (tyro reads None as no path)")
         if args.eval_model:
+            ignored = [g for g in given if g not in ("--eval-model", "--seed", "--n-eval-episodes")]
+            if ignored:
+                raise UsageError(
+                    f"--eval-model uses its run's config.json (only --seed, --n-eval-episodes apply); drop {ignored[0]}"
+                )
             return evaluate_saved(args)
         args, run_dir, saved = load_run(args, sys.argv[1:]) if args.resume else (check_args(args), None, None)
         with Run(args, run_dir, saved) as run:
