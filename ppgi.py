@@ -677,7 +677,9 @@ def check_args(args: Args) -> Args:
     for names, what in (POSITIVE, "positive"), (NON_NEGATIVE, ">= 0"), (FRACTIONS, "in [0, 1]"):
         for name, v in ((name, getattr(args, name)) for name in names):
             if v is not None and not (math.isfinite(v) and ranges[what](v)):  # inf is no size, nan no fraction
-                raise UsageError(f"--{name.replace('_', '-')} must be {what} and finite, got {v}")
+                raise UsageError(
+                    f"--{name.replace('_', '-')} must be {what}{'' if math.isfinite(v) else ' and finite'}, got {v}"
+                )
     if not 0 <= args.seed < 2**32:  # JAX keys hold 32 bits: larger seeds would collide
         raise UsageError(f"--seed must be in [0, 2^32), got {args.seed}")
     if not re.fullmatch(r"[\w.+-]{1,64}", args.exp_name) or set(args.exp_name) == {"."}:  # one folder name

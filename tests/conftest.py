@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import warnings
 
 import pytest
 
@@ -53,21 +54,26 @@ def run(tmp_path):
 
 
 @pytest.fixture
-def cli(tmp_path, monkeypatch, capsys):
+def cli(tmp_path, monkeypatch, capfd):
     """A script's main() in this process, as `python SCRIPT ARGS...` in tmp_path would run it: returns (exit code,
-    stderr). For input that is refused before anything runs, this is the process without its start-up cost."""
+    stderr). For input that is refused before anything runs, this is the process without its start-up cost.
+    stderr is read at file descriptor 2 (what C code and child processes write too), and every warning raised
+    is added to it as Python would print it: pytest's own warning capture would otherwise swallow them."""
 
     def call(script, *args):
         module = importlib.import_module(script[:-3])
         monkeypatch.chdir(tmp_path)
         monkeypatch.setattr(sys, "argv", [script, *args])
-        capsys.readouterr()
-        try:
-            module.main()
-            code = 0
-        except SystemExit as e:
-            code = e.code
-        return code, capsys.readouterr().err
+        capfd.readouterr()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                module.main()
+                code = 0
+            except SystemExit as e:
+                code = e.code
+        shown = "".join(warnings.formatwarning(w.message, w.category, w.filename, w.lineno) for w in caught)
+        return code, capfd.readouterr().err + shown
 
     return call
 
@@ -91,7 +97,7 @@ def assert_one_line_error(code, stderr, script, message, tmp_path):
 
 
 def assert_refused_by_the_parser(code, stderr, tmp_path):
-    """Input tyro's parser refuses: its own message (a box, several lines), a non-zero exit, no traceback,
+    """Input tyro's parser refuses: its own message (a box, several lines), exit code 2, no traceback,
     nothing written."""
-    assert code not in (0, None) and "Traceback" not in stderr and stderr.strip(), stderr
+    assert code == 2 and "Traceback" not in stderr and stderr.strip(), stderr
     assert not os.path.exists(tmp_path / "runs")

@@ -43,7 +43,7 @@ def test_tiny_run_writes_outputs_and_the_saved_model_evaluates(run, tmp_path, en
     assert glob.glob(os.path.join(d, "events.out.tfevents.*"))
     model = os.path.join(d, "model.eqx")
     assert os.path.getsize(model) > 0
-    e = run("ppgi_her.py", "--eval-model", model, "--n-eval-episodes", "2", "--num-envs", "1")
+    e = run("ppgi_her.py", "--eval-model", model, "--n-eval-episodes", "2")
     assert e.returncode == 0, e.stderr
     assert re.search(r"success_rate=\d\.\d{3}", e.stdout), e.stdout
 
@@ -108,13 +108,22 @@ BAD_INPUTS = [
     (["--env-id", "NoSuchEnv-v1"], "unknown env id 'NoSuchEnv-v1'"),
     (["--env-id", "HalfCheetah-v5"], "not a Fetch goal task"),
     (["--total-timesteps", "0"], "--total-timesteps must be positive"),
-    (["--total-timesteps", "1000"], "--total-timesteps 1000 is below one cycle (2500 steps)"),
+    (["--total-timesteps", "50"], "--total-timesteps 50 is below one cycle (100 steps)"),
+    (["--thesis-settings", "--total-timesteps", "1000"], "--total-timesteps 1000 is below one cycle (2500 steps)"),
+    (["--env-id", "FetchPush-v2", "--total-timesteps", "50"], "below one cycle"),  # no notice before the error
     (["--batch-size", "0"], "--batch-size must be positive"),
     (["--num-envs", "-2"], "--num-envs must be positive"),
     (["--num-envs", "3"], "must be a multiple of --num-envs"),
     (["--episodes-per-cycle", "0"], "--episodes-per-cycle must be positive"),
     (["--critic-iters", "0"], "--critic-iters must be positive"),
-    (["--buffer-size", "100"], "must hold one cycle"),
+    (["--buffer-size", "50"], "must hold one cycle"),
+    (["--seed", "-1"], "--seed must be in [0, 2^32), got -1"),
+    (["--critic-lr", "inf"], "--critic-lr must be positive and finite, got inf"),
+    (["--exp-name", "a/b"], "--exp-name must be 1-64 letters"),
+    (["--exp-name", "x" * 300], "--exp-name must be 1-64 letters"),
+    (["--eval-model", "None"], "--eval-model needs a path"),
+    (["--resume", "None"], "--resume needs a path"),
+    (["--eval-model", "m.eqx", "--nu", "0.5"], "drop --nu"),
     (["--policy-std", "0"], "--policy-std must be positive"),
     (["--her-k", "-1"], "--her-k must be >= 0"),
     (["--action-l2", "-1"], "--action-l2 must be >= 0, got -1.0"),
@@ -149,3 +158,37 @@ def test_corrupt_or_foreign_saved_model_is_refused(run, tmp_path):
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode != 0 and len(lines) == 1 and "cannot load" in lines[0], p.stderr
     assert (d / "model.eqx").read_bytes() == b"not a model"
+
+
+def progress(cwd):
+    with open(os.path.join(only_run_dir(cwd), "progress.csv"), newline="") as f:
+        return [
+            {k: v for k, v in r.items() if k not in ("wall_time", "charts/SPS") and "time/" not in k}
+            for r in csv.DictReader(f)
+        ]
+
+
+# Each option reaches the kernels: switched off inside the script (a one-line defect such as `if args.clip_target:`
+# made `if False:`, `action_l2` not passed to q_loss, `future_p` fixed, `strong_exploration` not passed to
+# make_policy, the --mix branch ignored), the run with it would equal the run without it.
+FLIPPED = [  # (flag, a column the option changes in the first rows)
+    (["--no-clip-target"], "losses/q_target_max"),
+    (["--action-l2", "0"], "losses/policy_loss"),
+    (["--no-her"], "losses/q_target_mean"),
+    (["--no-strong-exploration"], "losses/qf_loss"),
+    (["--mix", "sum"], "charts/mu_abs_mean"),
+]
+
+
+def test_each_option_changes_the_run(run, tmp_path):
+    base_dir = tmp_path / "base"
+    base_dir.mkdir()
+    assert run("ppgi_her.py", "--env-id", "FetchPush-v4", *TINY, cwd=base_dir).returncode == 0
+    base = progress(base_dir)
+    assert all(float(r["losses/q_target_max"]) <= 0 for r in base)  # the default clips targets to [-1/(1-g), 0]
+    for flags, column in FLIPPED:
+        cwd = tmp_path / flags[0].strip("-")
+        cwd.mkdir()
+        p = run("ppgi_her.py", "--env-id", "FetchPush-v4", *TINY, *flags, cwd=cwd)
+        assert p.returncode == 0, p.stderr
+        assert [r[column] for r in progress(cwd)] != [r[column] for r in base], flags

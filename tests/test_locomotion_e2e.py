@@ -101,6 +101,17 @@ BAD_INPUTS = [
     (["--buffer-size", "10"], "must hold one epoch"),
     (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
     (["--eval-model", "nope.eqx"], "no saved model at nope.eqx"),
+    (["--eval-model", "m.eqx", "--nu", "5", "--env-id", "HalfCheetah-v5"], "drop --nu"),
+    (["--eval-model", "None"], "--eval-model needs a path"),
+    (["--env-id", "Pendulum-v1"], "Pendulum-v1 is not a MuJoCo env"),
+    (["--env-id", "Hopper"], "unknown env id 'Hopper'"),  # without gymnasium's "Using Hopper-v5" before it
+    (["--env-id", "Hopper-v4", "--total-timesteps", "10"], "below one epoch"),  # no notice before the error
+    (["--seed", "-1"], "--seed must be in [0, 2^32), got -1"),
+    (["--seed", str(2**32)], "--seed must be in [0, 2^32)"),
+    (["--critic-lr", "inf"], "--critic-lr must be positive and finite, got inf"),
+    (["--policy-lr", "nan"], "--policy-lr must be positive and finite, got nan"),
+    (["--exp-name", "a/b"], "--exp-name must be 1-64 letters"),
+    (["--exp-name", ".."], "--exp-name must be 1-64 letters"),
 ]
 
 

@@ -228,6 +228,7 @@ x = np.random.default_rng(0).normal(size=(16, od)).astype(np.float32)
 g = np.random.default_rng(1).normal(size=(16, gd)).astype(np.float32)
 pol = m.make_policy(actor, (s1.params(), s2.params()), None, None, deterministic=True)
 print(pol(x, g).tobytes().hex())
+init = m.build_models(od, gd, ad, cfg["policy_std"], jax.random.PRNGKey(cfg["seed"]))[0]
 """
     else:
         code += """
@@ -237,12 +238,23 @@ actor, critic, _ = m.build_models(od, ad, 1.0, jax.random.PRNGKey(0))
 actor, critic = eqx.tree_deserialise_leaves(sys.argv[1], (actor, critic))
 x = np.random.default_rng(0).normal(size=(16, od)).astype(np.float32)
 print(m.make_policy(actor, None, deterministic=True)(x).tobytes().hex())
+init = m.build_models(od, ad, cfg["policy_std"], jax.random.split(jax.random.PRNGKey(cfg["seed"]))[1])[0]
+"""
+    # The saved policy is the trained one: the actor of the final checkpoint (the Learner's first leaves), not the
+    # initial network (defect: `run.save_model` given the models built before training).
+    code += f"""
+import pickle
+leaves = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(actor, eqx.is_array))]
+final = pickle.load(open({os.path.join(run_dir, "checkpoint.ckpt")!r}, "rb"))["arrays"][: len(leaves)]
+start = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(init, eqx.is_array))]
+print(all(np.array_equal(a, b) for a, b in zip(leaves, final)), any((a != b).any() for a, b in zip(leaves, start)))
 """
     model = os.path.join(run_dir, "model.eqx")
     a = subprocess.run([sys.executable, "-c", code, model], capture_output=True, text=True, cwd=tmp_path)
     b = subprocess.run([sys.executable, "-c", code, model], capture_output=True, text=True, cwd=tmp_path)
     assert a.returncode == 0, a.stderr
     assert a.stdout == b.stdout and len(a.stdout) > 100
+    assert a.stdout.split()[-2:] == ["True", "True"], a.stdout  # the final checkpoint's actor, moved from the start
 
 
 @pytest.mark.parametrize("script", ["ppgi_her.py", "ppgi.py"])
