@@ -776,6 +776,13 @@ def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
     return envs, envs.reset(seed=seed)[0]
 
 
+def exit_now(signum, frame=None):
+    """Exit at once on a signal; the env workers first (left behind, each would print a traceback)."""
+    for child in multiprocessing.active_children():
+        child.kill()
+    os._exit(128 + signum)
+
+
 def check_args(args: Args) -> Args:
     """The range tables, the script's own checks and defaults (resolve_args), then what the extras need."""
     NOTICES.clear()
@@ -893,7 +900,7 @@ class Run(contextlib.ExitStack):
         if self.signum is not None:
             name = signal.Signals(signum).name
             print(f"{SCRIPT}: second {name}: stopped at once; the last checkpoint is kept", file=sys.stderr)
-            os._exit(128 + signum)
+            exit_now(signum)
         self.signum = signum
 
     def check_finite(self, step, named):
@@ -1052,6 +1059,9 @@ def main():
         msg, code = (f"error: {e}", 2) if isinstance(e, UsageError) else e.args
         print(f"{SCRIPT}: {msg}", file=sys.stderr)
         sys.exit(code)
+    finally:  # past the run, a signal in the exit's clean-up (env workers, JAX) ends the process at once, quietly
+        for sig in SIGNALS:
+            signal.signal(sig, exit_now)
 
 
 if __name__ == "__main__":
