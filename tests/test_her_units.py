@@ -226,16 +226,15 @@ def run_policy_phase(seed, iters, lr, nu, mix="sum"):
     return actor, critic, norm, q_obs, q_goal, x, a, new_actor, stats
 
 
-def test_policy_phase_climbs_q_and_leaves_the_critic_alone():
-    critic_before = setup_loss(3)[1]
-    leaves_before = [np.array(leaf) for leaf in jax.tree.leaves(H.eqx.filter(critic_before, H.eqx.is_array))]
+def test_policy_phase_climbs_q_through_the_mean_only():
+    """nu = 1: the phase ascends Q_w and moves the mean network only. (Q_w is frozen in this phase by construction:
+    policy_phase takes the critic and never returns one, so no test of it could fail; the gradient that must not
+    reach the critic is checked where it could, in test_q_term_does_not_move_log_std and the loss tests.)
+    Defects it fails on: q_loss with lax.stop_gradient on mu (no ascent); the Q term reaching log_std."""
     actor, critic, norm, q_obs, q_goal, x, a, new_actor, stats = run_policy_phase(3, 10, 3e-3, 1.0)
     xq0 = H.net_input(norm, q_obs[0], q_goal[0])
     assert float(critic(xq0, new_actor(xq0)).mean()) > float(critic(xq0, actor(xq0)).mean())  # ascends Q
     assert int(stats["pi_iters"]) == 10  # nu = 1: no KL early stop
-    for before, after in zip(leaves_before, jax.tree.leaves(H.eqx.filter(critic, H.eqx.is_array))):
-        np.testing.assert_array_equal(before, np.asarray(after))  # Q_w is frozen in the policy step
-    np.testing.assert_array_equal(np.asarray(critic(x, a)), np.asarray(critic_before(x, a)))
     assert np.array_equal(np.asarray(new_actor.log_std), np.asarray(actor.log_std))  # nu = 1: Q term only
 
 

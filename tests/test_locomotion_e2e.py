@@ -138,11 +138,29 @@ def test_cv_samples_must_be_positive(cli, tmp_path):
 
 
 def test_cv_order_flag_runs_the_other_order_and_is_recorded(run, tmp_path):
-    p = run("ppgi_cv.py", "--env-id", "Hopper-v5", "--cv-order", "subtract-then-normalise", *TINY)
+    """The other order changes the learning signal (defect: `first = args.cv_order == ...` made `first = True`)."""
+    signal = {}
+    for order in ("normalise-then-subtract", "subtract-then-normalise"):
+        (tmp_path / order).mkdir()
+        p = run("ppgi_cv.py", "--env-id", "Hopper-v5", "--cv-order", order, *TINY, cwd=tmp_path / order)
+        assert p.returncode == 0, p.stderr
+        d = only_run_dir(tmp_path / order)
+        assert json.load(open(os.path.join(d, "config.json")))["cv_order"] == order
+        signal[order] = [r["losses/ppo_objective"] for r in csv.DictReader(open(os.path.join(d, "progress.csv")))]
+        assert len(signal[order]) == 3
+    assert signal["normalise-then-subtract"] != signal["subtract-then-normalise"]
+
+
+@pytest.mark.parametrize("script,b", [("ppgi.py", "nu"), ("ppgi_cv.py", 1.0)])
+def test_the_q_terms_weight_is_nu_without_the_control_variate_and_1_with_it(run, tmp_path, script, b):
+    """Alg. 2 line 16: b = nu without the CV, 1 with it (defect: `b = nu_j` in ppgi_cv.py). One policy step a
+    round, so the logged loss is the first step's: (1 - nu) (-PPO) + b (-Q) of the logged objectives."""
+    p = run(script, "--env-id", "Hopper-v5", *TINY, "--pi-iters", "1", "--nu", "0.5")
     assert p.returncode == 0, p.stderr
-    d = only_run_dir(tmp_path)
-    assert json.load(open(os.path.join(d, "config.json")))["cv_order"] == "subtract-then-normalise"
-    assert len(list(csv.DictReader(open(os.path.join(d, "progress.csv"))))) == 3
+    for r in csv.DictReader(open(os.path.join(only_run_dir(tmp_path), "progress.csv"))):
+        ppo, q, loss = (float(r[f"losses/{k}"]) for k in ("ppo_objective", "q_objective", "policy_loss"))
+        weight = 0.5 if b == "nu" else b
+        assert abs(loss - (-0.5 * ppo - weight * q)) <= 1e-5 * (1 + abs(loss)), r
 
 
 def test_cv_order_must_be_one_of_the_two(cli, tmp_path):
