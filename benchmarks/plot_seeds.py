@@ -1,6 +1,7 @@
 """Several runs of one configuration (seeds) side by side: eval success against env steps and minutes, and a
-Markdown table of when each first reached 0.5 and 0.9, its final success, the least success after 0.9 and
-the evaluation from which it stays >= 0.8.
+Markdown table of when each first reached 0.5 and 0.9, its final success, the least success after 0.9, the
+share of evaluations >= 0.8 from the first 0.9 on and how many steps that covers, and the evaluation from which
+it stays >= 0.8.
 
     python benchmarks/plot_seeds.py benchmarks/results/<name>.png runs/*/progress.csv [--copy-csv-to DIR]
 """
@@ -61,11 +62,12 @@ def main(argv=None):
             return 2
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     head = ["seed", "steps (min) to 0.5", "steps (min) to 0.9", "final", "least after first 0.9"]
-    print("| " + " | ".join(head + [">= 0.8 from (min) on", "last step (min)"]) + " |")
-    print("|---|---|---|---|---|---|---|")
+    head += ["evals >= 0.8 after it", "steps after it", ">= 0.8 from (min) on", "last step (min)"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
     for path, seed, pts in runs:
         if not pts:
-            print(f"| {seed} | no evaluation yet | | | | | |")
+            print(f"| {seed} | no evaluation yet |" + " |" * (len(head) - 2))
             continue
         label = f"seed {seed}" if seed is not None else path
         axes[0].plot([s for s, _, _ in pts], [v for _, _, v in pts], "o-", ms=2, label=label)
@@ -75,11 +77,14 @@ def main(argv=None):
             hit = first(pts, threshold)
             cells.append(f"{hit[0]:,} ({hit[1]:.1f})" if hit else "-")
         hit = first(pts, 0.9)
-        after = f"{min(v for s, _, v in pts if s >= hit[0]):.2f}" if hit else "-"
+        later = [v for s, _, v in pts if hit and s >= hit[0]]
+        after = f"{min(later):.2f}" if hit else "-"
+        share = f"{sum(v >= 0.8 for v in later) / len(later):.0%} of {len(later)}" if hit else "-"
+        span = f"{pts[-1][0] - hit[0]:,}" if hit else "-"
         hold = holds_from(pts, 0.8)
         hold = f"{hold[0]:,} ({hold[1]:.1f})" if hold else "-"
         last = f"{pts[-1][0]:,} ({pts[-1][1]:.1f})"
-        print(f"| {seed} | {cells[0]} | {cells[1]} | {pts[-1][2]:.2f} | {after} | {hold} | {last} |")
+        print(f"| {seed} | {cells[0]} | {cells[1]} | {pts[-1][2]:.2f} | {after} | {share} | {span} | {hold} | {last} |")
         if a.copy_csv_to:
             os.makedirs(a.copy_csv_to, exist_ok=True)
             shutil.copy(path, os.path.join(a.copy_csv_to, f"seed{seed}.csv"))
