@@ -24,6 +24,12 @@ import ppgi
 import ppgi_her
 
 
+@pytest.fixture(scope="module")
+def her_curve(tmp_path_factory):
+    """The uninterrupted LONG run of ppgi_her.py (checkpoints change nothing learned: one curve for all)."""
+    return uninterrupted("ppgi_her.py", tmp_path_factory.mktemp("her_curve"))
+
+
 # ---------------------------------------------------------------- TensorBoard on resume
 def tensorboard_steps(run_dir, tag):
     """The steps of `tag` as TensorBoard shows them: a SessionLog START at step s drops what came before at s+."""
@@ -43,9 +49,8 @@ def tensorboard_steps(run_dir, tag):
     return steps, purges
 
 
-def test_resume_after_sigkill_purges_tensorboard_past_the_checkpoint(tmp_path):
-    script, extra = "ppgi_her.py", ["--checkpoint-every", "4"]  # a checkpoint every 8 cycles: at step 800
-    expected = uninterrupted(script, tmp_path, extra)
+def test_resume_after_sigkill_purges_tensorboard_past_the_checkpoint(tmp_path, her_curve):
+    script, extra, expected = "ppgi_her.py", ["--checkpoint-every", "4"], her_curve  # checkpoints at step 800
     cwd = tmp_path / "killed"
     cwd.mkdir()
     proc = start(script, [*LONG[script], *extra], cwd)
@@ -236,9 +241,8 @@ m.main()
 
 
 @pytest.mark.parametrize("point", ["inside", "fsync", "rename"])
-def test_a_kill_inside_a_checkpoint_write_keeps_the_last_one_and_resumes_to_the_same_curve(tmp_path, point):
-    extra = ["--checkpoint-every", "1"]
-    expected = uninterrupted("ppgi_her.py", tmp_path, extra)
+def test_a_kill_inside_a_checkpoint_write_keeps_the_last_one_and_resumes_to_the_same_curve(tmp_path, point, her_curve):
+    extra, expected = ["--checkpoint-every", "1"], her_curve
     cwd = tmp_path / "killed"
     cwd.mkdir()
     cmd = [sys.executable, "-c", BLOCKED, point, *LONG["ppgi_her.py"], *extra]
