@@ -300,8 +300,6 @@ class Run:
 
     def argv(self):
         out = [os.path.join(ROOT, self.script)]
-        if self.script == "ppgi_her.py":  # the thesis' figures run with its settings (the defaults before 2026-12-15,
-            out.append("--thesis-settings")  # so it is not part of a run's hash: existing run folders stay theirs)
         for k, v in self.flags.items():
             out += [k] if v is None else [k, str(v)]
         return out + ["--seed", str(self.seed)]

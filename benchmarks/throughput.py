@@ -55,7 +55,6 @@ def training(env_id, rounds, extra, script=None):
     """Run the script for `rounds` update rounds; per-round times come from its progress.csv."""
     fetch = env_id.startswith("Fetch")
     script = script or ("ppgi_her.py" if fetch else "ppgi.py")
-    extra = ["--thesis-settings", *extra] if fetch else extra  # the thesis' 50-episode cycles, its batch 4096
     per_round = (
         (50 * int(extra[extra.index("--episodes-per-cycle") + 1]) if "--episodes-per-cycle" in extra else 2500)
         if fetch

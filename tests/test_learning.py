@@ -1,10 +1,11 @@
 """Learning on real envs, with thresholds and budgets measured on this project's 2-core machines (README).
 
-FetchReach-v4, hindsight PPGI at nu = 1 (the DDPG variant, HER on), 2 episodes per cycle, 5 cycles per epoch, the
-default batch 1024: seeds 1 / 3 first passed eval success 0.9 at 9.5k / 7k steps (seed 2 not within 10k); the test
-runs seed 1 for 15k. InvertedPendulum-v5 at nu = 0.2, the default 1000 critic steps of batch 256, evaluated every
-20k steps: ppgi.py seeds 1 / 2 / 3 first reached an eval return of 1000 at 60k steps each; ppgi_cv.py (the control
-variate hurts, as in the thesis' Fig. 6) first passed 50 at 40k / 60k / 40k. The tests run seed 1 for 100k.
+FetchReach-v4 with ppgi_her.py --fast-settings (nu = 0.4, --mix update, 2-episode cycles, an evaluation of 20
+episodes every 2000 steps): seeds 1 / 2 / 3 first passed eval success 0.9 at 6k / 8k / SEED3 steps on 2026-12-15
+(benchmarks/results/fetchreach_default/); the test runs seed 1 for 10k. InvertedPendulum-v5 at nu = 0.2, the
+default 1000 critic steps of batch 256, evaluated every 20k steps: ppgi.py seeds 1 / 2 / 3 first reached an eval
+return of 1000 at 60k steps each; ppgi_cv.py (the control variate hurts, as in the thesis' Fig. 6) first passed 50
+at 40k / 60k / 40k. The tests run seed 1 for 100k.
 """
 
 import csv
@@ -23,11 +24,9 @@ def first_step_reaching(rows, column, threshold):
     return next((int(r["global_step"]) for r in rows if r[column] != "" and float(r[column]) >= threshold), None)
 
 
-def test_hindsight_ppgi_solves_fetch_reach(tmp_path):
-    args = ["--env-id", "FetchReach-v4", "--nu", "1.0", "--seed", "1", "--episodes-per-cycle", "2"]
-    p = run_script(
-        "ppgi_her.py", [*args, "--cycles-per-epoch", "5", "--total-timesteps", "15000"], tmp_path, timeout=900
-    )
+def test_hindsight_ppgi_solves_fetch_reach_with_fast_settings(tmp_path):
+    args = ["--env-id", "FetchReach-v4", "--fast-settings", "--seed", "1", "--total-timesteps", "10000"]
+    p = run_script("ppgi_her.py", args, tmp_path, timeout=900)
     assert p.returncode == 0, p.stderr
     rows = progress(tmp_path)
     step = first_step_reaching(rows, "eval/success_rate", 0.9)

@@ -187,9 +187,10 @@ def test_track_continues_the_same_wandb_run_on_resume(tmp_path):
 def test_num_envs_defaults_to_the_largest_divisor_of_a_round_up_to_the_cpu_count(monkeypatch, cpus, expected):
     monkeypatch.setattr(os, "cpu_count", lambda: cpus)
     assert ppgi.resolve_args(ppgi.Args(env_id="Hopper-v5")).num_envs == expected  # 4000 steps an epoch
-    args = ppgi_her.Args(env_id="FetchReach-v4", thesis_settings=True, episodes_per_cycle=50)
+    args = ppgi_her.Args(env_id="FetchReach-v4")
     assert ppgi_her.resolve_args(args).num_envs == {3: 2, 4: 2, 16: 10}.get(cpus, expected)  # 50 episodes
-    assert ppgi_her.resolve_args(ppgi_her.Args(env_id="FetchReach-v4")).num_envs == min(expected, 2)  # 2
+    fast = ppgi_her.Args(env_id="FetchReach-v4", fast_settings=True, episodes_per_cycle=2)
+    assert ppgi_her.resolve_args(fast).num_envs == min(expected, 2)  # 2 episodes
 
 
 @pytest.mark.parametrize(
