@@ -19,7 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
-def evals(path, metric):
+def evals(path, metric, label_by=("seed",)):
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     seed = None
@@ -27,7 +27,8 @@ def evals(path, metric):
     if os.path.exists(config):
         import json  # noqa: PLC0415
 
-        seed = json.load(open(config)).get("seed")
+        cfg = json.load(open(config))
+        seed = ", ".join(f"{k} {cfg.get(k)}" for k in label_by) if label_by != ("seed",) else cfg.get("seed")
     elif re.fullmatch(r"seed\d+\.csv", os.path.basename(path)):  # a copy made by --copy-csv-to
         seed = int(os.path.basename(path)[4:-4])
     return seed, [(int(r["global_step"]), float(r["wall_time"]) / 60, float(r[metric])) for r in rows if r[metric]]
@@ -52,11 +53,12 @@ def main(argv=None):
     p.add_argument("--metric", default="eval/success_rate")
     p.add_argument("--title", default="")
     p.add_argument("--copy-csv-to", help="copy each progress.csv here as seed<N>.csv (committed beside the figure)")
+    p.add_argument("--label-by", default="seed", help="config.json fields that name each run, comma-separated")
     a = p.parse_args(argv)
     runs = []
     for path in a.progress:
         try:
-            runs.append((path, *evals(path, a.metric)))
+            runs.append((path, *evals(path, a.metric, tuple(a.label_by.split(",")))))
         except (OSError, KeyError, ValueError) as e:
             print(f"plot_seeds.py: error: cannot read {a.metric} from {path}: {e}", file=sys.stderr)
             return 2

@@ -1,8 +1,8 @@
 """Learning on real envs, with thresholds and budgets measured on this project's 2-core machines (README).
 
 FetchReach-v4 with ppgi_her.py --fast-settings (nu = 0.4, --mix update, 2-episode cycles, an evaluation of 20
-episodes every 2000 steps): seeds 1 / 2 / 3 first passed eval success 0.9 at 6k / 8k / SEED3 steps on 2026-12-15
-(benchmarks/results/fetchreach_default/); the test runs seed 1 for 10k. InvertedPendulum-v5 at nu = 0.2, the
+episodes every 2000 steps): seeds 1 / 2 / 3 first passed eval success 0.9 at 6k / 8k / 6k steps on 2026-12-15
+(benchmarks/results/fetchreach_fast/); the test runs seed 1 for 10k. InvertedPendulum-v5 at nu = 0.2, the
 default 1000 critic steps of batch 256, evaluated every 20k steps: ppgi.py seeds 1 / 2 / 3 first reached an eval
 return of 1000 at 60k steps each; ppgi_cv.py (the control variate hurts, as in the thesis' Fig. 6) first passed 50
 at 40k / 60k / 40k. The tests run seed 1 for 100k.
