@@ -5,7 +5,7 @@ episodes every 2000 steps): seeds 1 / 2 / 3 first passed eval success 0.9 at 6k 
 (benchmarks/results/fetchreach_fast/); the test runs seed 1 for 10k. InvertedPendulum-v5 at nu = 0.2, the
 default 1000 critic steps of batch 256, evaluated every 20k steps: ppgi.py seeds 1 / 2 / 3 first reached an eval
 return of 1000 at 60k steps each; ppgi_cv.py (the control variate hurts, as in the thesis' Fig. 6) first passed 50
-at 40k / 60k / 40k. The tests run seed 1 for 100k.
+at 40k / 60k / 40k. The tests run seed 1 one evaluation past that: 80k and 60k.
 """
 
 import csv
@@ -33,8 +33,9 @@ def test_hindsight_ppgi_solves_fetch_reach_with_fast_settings(tmp_path):
     assert step is not None, [r["eval/success_rate"] for r in rows if r["eval/success_rate"]]
 
 
-@pytest.mark.parametrize("script,threshold", [("ppgi.py", 900), ("ppgi_cv.py", 50)])
-def test_ppgi_learns_inverted_pendulum(tmp_path, script, threshold):
+# budgets: one evaluation (20k steps) past where seed 1 first passed the threshold (runs are deterministic on CPU)
+@pytest.mark.parametrize("script,threshold,budget", [("ppgi.py", 900, "80000"), ("ppgi_cv.py", 50, "60000")])
+def test_ppgi_learns_inverted_pendulum(tmp_path, script, threshold, budget):
     """ppgi.py balances the pendulum (1000 is the maximum); ppgi_cv.py beats a random policy (5-10) clearly."""
     p = run_script(
         script,
@@ -46,7 +47,7 @@ def test_ppgi_learns_inverted_pendulum(tmp_path, script, threshold):
             "--seed",
             "1",
             "--total-timesteps",
-            "100000",
+            budget,
             "--eval-every",
             "5",
         ],
