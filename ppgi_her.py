@@ -130,12 +130,19 @@ class Args:
     """PPO clip epsilon"""
     target_kl: float = 0.01
     """early-stop the policy steps once approx. KL > target-kl (the original HER code's rule; only if nu < 1)"""
+    kl_stop: Literal["both", "ppo"] = "both"
+    """what the KL stop halts: `both` terms (the original HER code), or the `ppo` term only, the Q term taking
+    every one of the pi_iters steps (Alg. 2 line 21 has no KL stop; not in the thesis)"""
     vf_lr: float = 1e-3
     """Adam learning rate of the on-policy critic V_u"""
     v_iters: int = 40
     """full-batch V steps per cycle (the original HER code used 40; Appendix A.3 says 80)"""
     policy_std: float = 0.4
     """initial std of the Gaussian policy (Sec. 6.3.3 found 0.4 best; the original code started at exp(-0.9))"""
+    learn_std: bool = True
+    """train log sigma with the PPO term (the original HER code); --no-learn-std keeps Sec. 4.2's constant sigma"""
+    normalise: bool = True
+    """standardise the networks' inputs by running mean and std (App. A.4); --no-normalise is Fig. 15's ablation"""
     strong_exploration: bool = False
     """Appendix A.5: with probability 0.2 a uniform random action, else a Gaussian sample with std 0.6"""
     n_eval_episodes: int = 10
@@ -563,6 +570,9 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
             sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef, args.action_l2)
             (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
             updates, new_opt_state = opt.update(grads, opt_state, params)
+            if args.kl_stop == "ppo":  # the step the Q term alone would take, once the KL stop has halted PPO's
+                (_, q_aux), g_q = grad(q_loss)(actor, critic, xq, args.action_l2)
+                u_q, s_q = opt.update(jax.tree.map(lambda g: b * g, g_q), opt_state, params)
         else:  # each term its own Adam, their steps mixed by the weights of Eq. 36: Adam's normalisation of the
             # summed gradient would give the larger term the step (on sparse rewards the unit-scale PPO noise),
             # whatever nu says. nu = 0 is PPO's step exactly, nu = 1 the Q term's.
@@ -571,10 +581,15 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
             u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
             u_q, s_q = opt.update(g_q, opt_state[1], params)
             updates, new_opt_state = jax.tree.map(lambda u, v: (1 - nu) * u + b * v, u_ppo, u_q), (s_ppo, s_q)
+            u_q, s_q = jax.tree.map(lambda v: b * v, u_q), (opt_state[0], s_q)
             loss, aux = (1 - nu) * ppo + b * q, aux | q_aux
         stopped = stopped | ((aux["approx_kl"] > args.target_kl) & (nu < 1))
-        new = (eqx.apply_updates(params, updates), new_opt_state)
-        params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), (params, opt_state), new)
+        mean_only = lambda u: eqx.tree_at(lambda u: u.log_std, u, replace_fn=jnp.zeros_like)
+        # Sec. 4.2's sigma is a constant: with --no-learn-std no step moves it
+        new = (eqx.apply_updates(params, updates if args.learn_std else mean_only(updates)), new_opt_state)
+        # the Q term moves the mean only (in --mix sum, Adam's momentum would carry log sigma on)
+        halted = (params, opt_state) if args.kl_stop == "both" else (eqx.apply_updates(params, mean_only(u_q)), s_q)
+        params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), halted, new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
 
     (params, opt_state, _), (loss, aux, active) = lax.scan(step, (params, opt_state, jnp.array(False)), (q_obs, q_goal))
@@ -678,7 +693,8 @@ def train(args: Args, run):
         buf = buffer_add(buf, ep.obs, ep.ag, np.repeat(ep.goal[:, None], T, 1), ep.action, ep.reward)
         newest = (buf.ptr - E + np.arange(E)) % len(buf.rewards)
         fresh = her_sample(buf, rng.choice(newest, E * T), rng.integers(0, T, E * T), rng, future_p, compute_reward)
-        L = L._replace(obs_stats=L.obs_stats.update(ep.obs), goal_stats=L.goal_stats.update(fresh.goal))
+        if args.normalise:  # else the stats stay at mean 0, std 1: inputs raw but for the clips to +-200, +-5
+            L = L._replace(obs_stats=L.obs_stats.update(ep.obs), goal_stats=L.goal_stats.update(fresh.goal))
         norm = (L.obs_stats.params(), L.goal_stats.params())
 
         # Alg. 2 lines 10-11: critic_iters steps on HER minibatches from B, then the Polyak update

@@ -89,6 +89,46 @@ _FETCH_SMALL = {"--episodes-per-cycle": 10, "--cycles-per-epoch": 4}
 # 5 epochs, and the final model.
 _SNAPSHOTS = {"--save-model": None, "--keep-checkpoints": None, "--checkpoint-every": 5}
 
+# Sec. 6.2.1's nu sweep
+_NUS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+
+# The locomotion budgets: `small` 20 epochs of 4000 steps, `full` the thesis' 250 epochs (Fig. 5's x-axis)
+_LOCO = {
+    "small": Budget(
+        (1, 2, 3),
+        {"--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5},
+        "80k steps = 20 epochs of 4000, eval (5 episodes) every 2 epochs, 3 seeds",
+    ),
+    "full": Budget(
+        (1, 2, 3, 4, 5),
+        {"--total-timesteps": 1_000_000, "--eval-every": 1},
+        "250 epochs of 4 episodes x 1000 steps (the script's default length), 5 seeds",
+    ),
+}
+
+# The complex Fetch tasks at the thesis' settings: `small` as fig12 small, `full` 100 epochs (Fig. 9, Tables 1-2)
+_PUSH_SMALL = {"--total-timesteps": 40_000, **_FETCH_SMALL}
+_EPOCHS_100 = {"--total-timesteps": 4_000_000}
+_COMPLEX = ("FetchPickAndPlace-v4", "FetchPush-v4")
+
+# `fast`: ppgi_her.py's --fast-settings (2-episode cycles, one Adam per term of Eq. 36, ...; README), 600k steps
+_FAST = Budget((1, 2, 3), {"--fast-settings": None, "--total-timesteps": 600_000}, "--fast-settings, 600k steps")
+
+
+def _tables_runs():
+    """Tables 1-2 (App. A.5), nu = 1, 100 epochs: critic lr x batch per worker x sampling (std 0.4 / 0.6 / 0.8, or
+    SE). The extracted tables list 3 marks per row in blocks of 4: read here as blocks of (lr, batch), rows of
+    std or SE; Table 2 (FetchPush) has all 36 such rows, Table 1 (FetchPickAndPlace) 24 of them."""
+    runs = {}
+    for lr in (1e-2, 1e-3, 1e-4):
+        for batch in (256, 512, 1024):
+            for std in (0.4, 0.6, 0.8, "SE"):
+                flags = {"--nu": 1.0, "--critic-lr": lr, "--batch-size": 4 * batch}
+                flags |= {"--strong-exploration": None} if std == "SE" else {"--policy-std": std}
+                runs[f"lr={lr:g}, batch={batch}, " + ("SE" if std == "SE" else f"std={std}")] = ("ppgi_her.py", flags)
+    return runs
+
+
 EXPERIMENTS = {
     "fig8": Experiment(
         title="Fig. 8: hindsight PPGI on FetchReach-v4, nu sweep with and without HER",
@@ -125,28 +165,16 @@ EXPERIMENTS = {
         title="Fig. 5: PPGI on HalfCheetah-v5 and Ant-v5, nu sweep",
         env_ids=("HalfCheetah-v5", "Ant-v5"),
         metric="eval/episodic_return",
-        runs={
-            "nu=0 (PPO)": ("ppgi.py", {"--nu": 0.0}),
-            "nu=0.2": ("ppgi.py", {"--nu": 0.2}),
-            "nu=1": ("ppgi.py", {"--nu": 1.0}),
-        },
+        runs={f"nu={nu:g}" + (" (PPO)" if nu == 0 else ""): ("ppgi.py", {"--nu": nu}) for nu in _NUS},
         panels={
-            "Fig. 5a: HalfCheetah-v5": ("HalfCheetah-v5", ["nu=0 (PPO)", "nu=0.2", "nu=1"]),
-            "Fig. 5b: Ant-v5": ("Ant-v5", ["nu=0 (PPO)", "nu=0.2", "nu=1"]),
+            "Fig. 5a: HalfCheetah-v5": (
+                "HalfCheetah-v5",
+                [f"nu={nu:g}" + (" (PPO)" if nu == 0 else "") for nu in _NUS],
+            ),
+            "Fig. 5b: Ant-v5": ("Ant-v5", [f"nu={nu:g}" + (" (PPO)" if nu == 0 else "") for nu in _NUS]),
         },
         profile=True,
-        budgets={
-            "small": Budget(
-                (1, 2, 3),
-                {"--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5},
-                "80k steps = 20 epochs of 4000, eval (5 episodes) every 2 epochs, 3 seeds",
-            ),
-            "full": Budget(
-                (1, 2, 3, 4, 5),
-                {"--total-timesteps": 1_000_000, "--eval-every": 1},
-                "250 epochs of 4 episodes x 1000 steps (the script's default length), 5 seeds",
-            ),
-        },
+        budgets=_LOCO,
     ),
     "fig6": Experiment(
         title="Fig. 6: PPGI at nu=0.2 on HalfCheetah-v5 and Ant-v5, control variate x eta",
@@ -202,15 +230,21 @@ EXPERIMENTS = {
         },
     ),
     "fig12": Experiment(
-        title="Fig. 12b / 11b: hindsight PPGI on FetchPush-v4, nu=0.8 against nu=1 (batch 1024 x 4 workers)",
-        env_ids=("FetchPush-v4",),
+        title="Fig. 12 / 11: hindsight PPGI on FetchPickAndPlace-v4 and FetchPush-v4, nu sweep (batch 1024 x 4)",
+        env_ids=_COMPLEX,
         metric="eval/success_rate",
         threshold=0.5,
         runs={
-            "nu=0.8": ("ppgi_her.py", {"--nu": 0.8, **_SNAPSHOTS}),  # its seed 1 is fig10's run
-            "nu=1": ("ppgi_her.py", {"--nu": 1.0}),
+            "nu=0.2": ("ppgi_her.py", {"--nu": 0.2}),
+            "nu=0.4": ("ppgi_her.py", {"--nu": 0.4}),
+            "nu=0.6": ("ppgi_her.py", {"--nu": 0.6}),
+            "nu=0.8": ("ppgi_her.py", {"--nu": 0.8, **_SNAPSHOTS}),  # its FetchPush seed 1 is fig10's run
+            "nu=1": ("ppgi_her.py", {"--nu": 1.0}),  # Fig. 11's batch 1024, for reference
         },
-        panels={"Fig. 12b / 11b: FetchPush-v4, batch 4096": ("FetchPush-v4", ["nu=0.8", "nu=1"])},
+        panels={
+            f"Fig. 12{p}: {env}, batch 4096": (env, ["nu=0.2", "nu=0.4", "nu=0.6", "nu=0.8", "nu=1"])
+            for p, env in zip("ab", _COMPLEX)
+        },
         budgets={
             "small": Budget(
                 (1, 2, 3),
@@ -222,6 +256,108 @@ EXPERIMENTS = {
                 {"--total-timesteps": 40_000_000, "--batch-size": 4096},
                 "thesis: 1000 epochs of 16 cycles x 50 episodes, batch 1024 on each of 4 workers, 3 seeds",
             ),
+            "fast": _FAST,
+        },
+    ),
+    "fig7": Experiment(
+        title="Fig. 7: PPGI on five more MuJoCo tasks, nu = 0, 0.2 and 1",
+        env_ids=("Hopper-v5", "Walker2d-v5", "Reacher-v5", "InvertedPendulum-v5", "InvertedDoublePendulum-v5"),
+        metric="eval/episodic_return",
+        runs={f"nu={nu:g}" + (" (PPO)" if nu == 0 else ""): ("ppgi.py", {"--nu": nu}) for nu in (0.0, 0.2, 1.0)},
+        panels={
+            f"Fig. 7{p}: {env}": (env, ["nu=0 (PPO)", "nu=0.2", "nu=1"])
+            for p, env in zip(
+                "abcde", ("Hopper-v5", "Walker2d-v5", "Reacher-v5", "InvertedPendulum-v5", "InvertedDoublePendulum-v5")
+            )
+        },
+        profile=True,
+        budgets=_LOCO,  # the thesis' caption: epochs of 4 x 1000 steps, 5 seeds; its epochs taken as Fig. 5's 250
+    ),
+    "fig9": Experiment(
+        title="Fig. 9: hindsight PPGI at nu = 1, critic learning rate, batch 256 x 4 workers, 100 epochs",
+        env_ids=_COMPLEX,
+        metric="eval/success_rate",
+        threshold=0.1,
+        runs={
+            f"lr={lr:g}": ("ppgi_her.py", {"--nu": 1.0, "--critic-lr": lr, "--batch-size": 1024})
+            for lr in (1e-2, 1e-3, 1e-4)
+        },
+        panels={f"Fig. 9{p}: {env}": (env, ["lr=0.01", "lr=0.001", "lr=0.0001"]) for p, env in zip("ab", _COMPLEX)},
+        budgets={
+            "small": Budget((1, 2, 3), _PUSH_SMALL, "10 episodes x 4 cycles per epoch, 40k steps, 3 seeds"),
+            "full": Budget((1, 2, 3, 4, 5), _EPOCHS_100, "thesis: 100 epochs of 16 cycles x 50 episodes, 5 seeds"),
+        },
+    ),
+    "fig11": Experiment(
+        title="Fig. 11: hindsight PPGI at nu = 1, std 0.4, critic lr 1e-3: batch 256 / 512 / 1024 per worker",
+        env_ids=_COMPLEX,
+        metric="eval/success_rate",
+        threshold=0.5,
+        runs={f"batch={b}": ("ppgi_her.py", {"--nu": 1.0, "--batch-size": 4 * b}) for b in (256, 512, 1024)},
+        panels={
+            f"Fig. 11{p}: {env}": (env, ["batch=256", "batch=512", "batch=1024"]) for p, env in zip("ab", _COMPLEX)
+        },
+        budgets={
+            "small": Budget((1, 2, 3), _PUSH_SMALL, "10 episodes x 4 cycles per epoch, 40k steps, 3 seeds"),
+            "full": Budget((1, 2, 3), {"--total-timesteps": 40_000_000}, "thesis: 1000 epochs of 40k steps, 3 seeds"),
+        },
+    ),
+    # Sec. 6.3.5: nu = 1 for 400 epochs, then -0.2 every 100 epochs, nu = 0 from epoch 800 to 1000. The small
+    # and fast budgets keep the shape: hold for 40% of the run, then a step every 10% of it.
+    "fig13": Experiment(
+        title="Fig. 13: hindsight PPGI with nu annealed from 1 to 0 (Sec. 6.3.5), batch 1024 x 4 workers",
+        env_ids=_COMPLEX,
+        metric="eval/success_rate",
+        threshold=0.5,
+        runs={"nu annealed 1 -> 0": ("ppgi_her.py", {"--nu": 1.0, "--nu-end": 0.0, "--nu-step": 0.2})},
+        panels={f"Fig. 13{p}: {env}": (env, ["nu annealed 1 -> 0"]) for p, env in zip("ab", _COMPLEX)},
+        budgets={
+            "small": Budget(
+                (1, 2, 3),
+                {**_PUSH_SMALL, "--batch-size": 4096, "--nu-hold-epochs": 8, "--nu-step-every": 2},
+                "as fig12 small (20 epochs of 2000 steps): nu = 1 for 8 epochs, then -0.2 every 2",
+            ),
+            "fast": Budget(
+                (1, 2, 3),
+                {**_FAST.flags, "--nu-hold-epochs": 24, "--nu-step-every": 6},
+                "--fast-settings, 60 epochs of 10k steps: nu = 1 for 24 epochs, then -0.2 every 6",
+            ),
+            "full": Budget(
+                (1, 2, 3),
+                {
+                    "--total-timesteps": 40_000_000,
+                    "--batch-size": 4096,
+                    "--nu-hold-epochs": 400,
+                    "--nu-step-every": 100,
+                },
+                "thesis: 1000 epochs of 40k steps, nu = 1 for 400, then -0.2 every 100, 3 seeds",
+            ),
+        },
+    ),
+    "fig15": Experiment(
+        title="Fig. 15 (App. A.4): hindsight PPGI at nu = 1 on FetchReach-v4, with and without the normaliser",
+        env_ids=("FetchReach-v4",),
+        metric="eval/success_rate",
+        threshold=0.9,
+        runs={
+            "moving-average normalisation": ("ppgi_her.py", {"--nu": 1.0}),  # fig8's nu=1
+            "no normalisation": ("ppgi_her.py", {"--nu": 1.0, "--no-normalise": None}),
+        },
+        panels={"Fig. 15: FetchReach-v4": ("FetchReach-v4", ["moving-average normalisation", "no normalisation"])},
+        budgets={
+            "small": Budget((1, 2, 3), {"--total-timesteps": 70_000, **_FETCH_SMALL}, "as fig8 small"),
+            "full": Budget((1, 2, 3, 4, 5), {"--total-timesteps": 1_250_000}, "as fig8 full (50 epochs), 5 seeds"),
+        },
+    ),
+    "tables": Experiment(
+        title="Tables 1-2 (App. A.5): hindsight PPGI at nu = 1, critic lr x batch x std / SE, 100 epochs",
+        env_ids=_COMPLEX,
+        metric="eval/success_rate",
+        runs=_tables_runs(),
+        panels={f"Table {i + 1}: {env}": (env, list(_tables_runs())) for i, env in enumerate(_COMPLEX)},
+        budgets={
+            "small": Budget((1,), _PUSH_SMALL, "10 episodes x 4 cycles per epoch, 40k steps, 1 seed"),
+            "full": Budget((1, 2, 3, 4, 5), _EPOCHS_100, "thesis: 100 epochs, 5 seeds (3 where its captions say)"),
         },
     ),
     # A toy sweep for the tests and for checking a set-up in seconds (not a thesis figure).
@@ -707,7 +843,9 @@ class _Parser(argparse.ArgumentParser):
 def parse(argv):
     p = _Parser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("experiments", nargs="*", help=f"one or more of: {', '.join(EXPERIMENTS)}")
-    p.add_argument("--budget", default="small", help="small (this machine) or full (the thesis'; a cluster)")
+    p.add_argument(
+        "--budget", default="small", help="small (this machine), full (the thesis'; a cluster) or fast (fig12, fig13)"
+    )
     p.add_argument("--seeds", type=int, nargs="+", help="only these seeds (default: the budget's)")
     p.add_argument("--results-dir", default=RESULTS, help="where runs, CSVs and plots go (default: %(default)s)")
     p.add_argument("--collect-only", action="store_true", help="run nothing: collect the CSV and plot again")
@@ -731,8 +869,9 @@ def parse(argv):
     for name in args.experiments:
         if name not in EXPERIMENTS:
             raise UsageError(f"unknown experiment {name!r}; one of {', '.join(EXPERIMENTS)}")
-    if args.budget not in ("small", "full"):
-        raise UsageError(f"--budget must be small or full, got {args.budget!r}")
+    for name in args.experiments:
+        if args.budget not in EXPERIMENTS[name].budgets:
+            raise UsageError(f"{name} has no --budget {args.budget!r}; it has {', '.join(EXPERIMENTS[name].budgets)}")
     if args.cluster not in ("local", "slurm"):
         raise UsageError(f"--cluster must be local or slurm, got {args.cluster!r}")
     for k in ("parallel", "timeout_min", "cpus_per_task", "array_parallelism", "mem_gb"):

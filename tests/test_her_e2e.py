@@ -170,12 +170,14 @@ def progress(cwd):
 
 # Each option reaches the kernels: switched off inside the script (a one-line defect such as `if args.clip_target:`
 # made `if False:`, `action_l2` not passed to q_loss, `future_p` fixed, `strong_exploration` not passed to
-# make_policy), the run with it would equal the run without it. --mix is tests/test_mix.py's.
+# make_policy, the normaliser's update skipped), the run with it would equal the run without it. --mix is
+# tests/test_mix.py's.
 FLIPPED = [  # (flag, a column the option changes in the first rows)
     (["--no-clip-target"], "losses/q_target_max"),
     (["--action-l2", "0"], "losses/policy_loss"),
     (["--no-her"], "losses/q_target_mean"),
     (["--no-strong-exploration"], "losses/qf_loss"),
+    (["--no-normalise"], "losses/qf_loss"),
 ]
 
 

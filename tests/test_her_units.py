@@ -208,7 +208,7 @@ def test_q_term_does_not_move_log_std():
     assert float(jnp.abs(flat(g.mean)).max()) > 0
 
 
-def run_policy_phase(seed, iters, lr, nu, mix="sum"):
+def run_policy_phase(seed, iters, lr, nu, mix="sum", **flags):
     """One policy phase on random data; returns (actor, critic, norm, q_obs, q_goal, x, a, new actor, stats)."""
     actor, critic, _, x, a, lp, adv, xq = setup_loss(seed)
     norm = (H.RunningStats.init(OD).params(), H.RunningStats.init(GD).params())
@@ -216,7 +216,7 @@ def run_policy_phase(seed, iters, lr, nu, mix="sum"):
     data = H.OnPolicyBatch(obs, goal, np.asarray(a), np.asarray(adv))
     q_obs, q_goal = np.repeat(obs[None, :32], iters, 0), np.repeat(goal[None, :32], iters, 0)
     args, opt_state = (
-        H.Args(policy_lr=lr, mix=mix, action_l2=0.0),
+        H.Args(policy_lr=lr, mix=mix, action_l2=0.0, **flags),
         H.optax.adam(lr).init(H.eqx.filter(actor, H.eqx.is_array)),
     )
     opt_state = opt_state if mix == "sum" else (opt_state, opt_state)
@@ -242,6 +242,29 @@ def test_kl_early_stop_when_nu_below_one():
     # big steps (lr 3e-2): the KL passes 0.01 (the original HER code's rule) within a few of the 40 iterations
     *_, st = run_policy_phase(4, 40, 3e-2, 0.5)
     assert 0 < int(st["pi_iters"]) < 40 and float(st["approx_kl"]) > 0.01  # the KL that stopped it is logged
+
+
+def test_kl_stop_ppo_halts_the_ppo_term_and_lets_the_q_term_go_on():
+    """--kl-stop ppo: the KL stop ends the PPO term's steps at the same step as --kl-stop both, and the Q term takes
+    the rest of the 40, climbing Q further while log sigma (which only PPO moves) stays where PPO left it.
+    Defects it fails on: the halted step kept as the old parameters (no Q steps after the stop); the Q-only step
+    taking PPO's momentum on log sigma in --mix sum."""
+    for mix in ("sum", "update"):
+        _, critic, norm, q_obs, q_goal, *_, both, st_both = run_policy_phase(4, 40, 3e-2, 0.5, mix)
+        *_, ppo, st_ppo = run_policy_phase(4, 40, 3e-2, 0.5, mix, kl_stop="ppo")
+        assert 0 < int(st_ppo["pi_iters"]) == int(st_both["pi_iters"]) < 40, mix
+        np.testing.assert_array_equal(np.asarray(ppo.log_std), np.asarray(both.log_std), err_msg=mix)
+        xq = H.net_input(norm, q_obs[0], q_goal[0])
+        assert float(critic(xq, ppo(xq)).mean()) > float(critic(xq, both(xq)).mean()) + 1e-3, mix
+
+
+def test_no_learn_std_keeps_sigma_constant():
+    """--no-learn-std (Sec. 4.2's constant sigma): the phase moves the mean and not log sigma."""
+    for mix in ("sum", "update"):
+        actor, *_, new, _ = run_policy_phase(4, 10, 3e-3, 0.5, mix, learn_std=False)
+        np.testing.assert_array_equal(np.asarray(new.log_std), np.asarray(actor.log_std), err_msg=mix)
+        *_, learned, _ = run_policy_phase(4, 10, 3e-3, 0.5, mix)
+        assert not np.array_equal(np.asarray(learned.log_std), np.asarray(actor.log_std)), mix
 
 
 def test_nu_schedule_follows_section_6_3_5():

@@ -90,3 +90,27 @@ def test_task_scores_and_iqm_intervals():
         np.stack(sweep.iqm_interval(sweep.task_scores(rows, "same", ("B",))[1], reps=200)), 300.0
     )
     assert sweep.task_scores(rows, "spread", ("A", "missing")) is None
+
+
+def test_every_experiment_runs_flags_the_scripts_accept():
+    """Every run of every experiment and budget (what `--list` prints) parses in its script and passes the
+    script's input checks: a misspelt flag or a value out of range fails here, not hours into a sweep."""
+    import importlib  # noqa: PLC0415
+
+    import tyro  # noqa: PLC0415
+
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    sweep = importlib.import_module("sweep")
+    checked = set()
+    for name, exp in sweep.EXPERIMENTS.items():
+        for budget in exp.budgets:
+            for r in sweep.make_runs(name, budget, "/nonexistent"):
+                argv = r.argv()[1:]
+                module = importlib.import_module(r.script[:-3])
+                args = tyro.cli(module.Args, args=argv, default=module.cli_defaults(argv))
+                args = module.check_args(args)
+                assert args.env_id.endswith("-v4") or args.env_id.endswith("-v5"), (name, budget, r.label)
+                checked.add((name, budget))
+    assert {(n, b) for n, e in sweep.EXPERIMENTS.items() for b in e.budgets} == checked
+    fig5 = sweep.EXPERIMENTS["fig5"]
+    assert [r[1]["--nu"] for r in fig5.runs.values()] == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]  # Sec. 6.2.1's sweep
