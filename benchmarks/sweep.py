@@ -1,14 +1,18 @@
 """Sweeps that reproduce the thesis' experiments (Sec. 6), with resumable runs, a results CSV and a plot.
 
 An experiment is data (EXPERIMENTS below): named runs (a script and its flags), the panels of the thesis
-figure they go into, and two budgets: `small` (fits this 2-core machine) and `full` (the thesis' epochs and
-seeds, for a cluster). Each run is the plain script with flags, run as a subprocess in its own folder; the
-runs go through submitit (its local executor here, Slurm on a cluster).
+figure they go into, and its budgets: `small` (fits this 2-core machine), `full` (the thesis' epochs and
+seeds, for a cluster) and, for the FetchPush questions, `fast` (ppgi_her.py --fast-settings). Each run is the
+plain script with flags, run as a subprocess in its own folder; the runs go through submitit (its local executor
+here, Slurm on a cluster).
 
     python benchmarks/sweep.py fig8 --budget small                  # Fig. 8a/8b, FetchReach-v4
     python benchmarks/sweep.py fig5 fig6 --budget small             # Fig. 5, Fig. 6, HalfCheetah-v5 and Ant-v5
     python benchmarks/sweep.py cv_order --budget small              # ppgi_cv.py's two --cv-order, HalfCheetah-v5
-    python benchmarks/sweep.py fig12 --budget small                 # Fig. 12b / 11b, FetchPush-v4
+    python benchmarks/sweep.py fig7 --budget small                  # Fig. 7, five more MuJoCo tasks
+    python benchmarks/sweep.py fig12 --budget small                 # Fig. 12a/12b (and 11's batch 1024)
+    python benchmarks/sweep.py fig9 fig11 fig13 fig15 tables        # Fig. 9, 11, 13, 15 and Tables 1-2
+    python benchmarks/sweep.py fig12 fig13 --budget fast            # the same questions with --fast-settings
     python benchmarks/sweep.py fig10 --budget small                 # models for Fig. 10 (then gripper_paths.py)
     python benchmarks/sweep.py fig8 --budget full --cluster slurm --partition gpu --timeout-min 2880
     python benchmarks/sweep.py fig8 --budget small --collect-only   # re-collect the CSV and re-plot
@@ -92,6 +96,11 @@ _SNAPSHOTS = {"--save-model": None, "--keep-checkpoints": None, "--checkpoint-ev
 # Sec. 6.2.1's nu sweep
 _NUS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 
+
+def _nu_label(nu):
+    return f"nu={nu:g}" + (" (PPO)" if nu == 0 else "")
+
+
 # The locomotion budgets: `small` 20 epochs of 4000 steps, `full` the thesis' 250 epochs (Fig. 5's x-axis)
 _LOCO = {
     "small": Budget(
@@ -165,13 +174,13 @@ EXPERIMENTS = {
         title="Fig. 5: PPGI on HalfCheetah-v5 and Ant-v5, nu sweep",
         env_ids=("HalfCheetah-v5", "Ant-v5"),
         metric="eval/episodic_return",
-        runs={f"nu={nu:g}" + (" (PPO)" if nu == 0 else ""): ("ppgi.py", {"--nu": nu}) for nu in _NUS},
+        runs={_nu_label(nu): ("ppgi.py", {"--nu": nu}) for nu in _NUS},
         panels={
             "Fig. 5a: HalfCheetah-v5": (
                 "HalfCheetah-v5",
-                [f"nu={nu:g}" + (" (PPO)" if nu == 0 else "") for nu in _NUS],
+                [_nu_label(nu) for nu in _NUS],
             ),
-            "Fig. 5b: Ant-v5": ("Ant-v5", [f"nu={nu:g}" + (" (PPO)" if nu == 0 else "") for nu in _NUS]),
+            "Fig. 5b: Ant-v5": ("Ant-v5", [_nu_label(nu) for nu in _NUS]),
         },
         profile=True,
         budgets=_LOCO,
@@ -193,18 +202,7 @@ EXPERIMENTS = {
             ),
             "Fig. 6b: Ant-v5": ("Ant-v5", ["no CV, random", "CV, random", "no CV, recent", "CV, recent"]),
         },
-        budgets={
-            "small": Budget(
-                (1, 2, 3),
-                {"--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5},
-                "as fig5 small",
-            ),
-            "full": Budget(
-                (1, 2, 3, 4, 5),
-                {"--total-timesteps": 1_000_000, "--eval-every": 1},
-                "as fig5 full, M = 4000, 5 seeds",
-            ),
-        },
+        budgets=_LOCO,
     ),
     # Not a thesis figure: the two orders of the control variate's advantage (Eq. 35; ppgi_cv.py --cv-order).
     # The default order's runs are fig6's "CV, random" (the same command).
@@ -222,12 +220,7 @@ EXPERIMENTS = {
                 ["normalise-then-subtract (default)", "subtract-then-normalise"],
             )
         },
-        budgets={
-            "small": Budget(
-                (1, 2, 3), {"--total-timesteps": 80_000, "--eval-every": 2, "--n-eval-episodes": 5}, "as fig5 small"
-            ),
-            "full": Budget((1, 2, 3, 4, 5), {"--total-timesteps": 1_000_000, "--eval-every": 1}, "as fig5 full"),
-        },
+        budgets=_LOCO,
     ),
     "fig12": Experiment(
         title="Fig. 12 / 11: hindsight PPGI on FetchPickAndPlace-v4 and FetchPush-v4, nu sweep (batch 1024 x 4)",
@@ -263,7 +256,7 @@ EXPERIMENTS = {
         title="Fig. 7: PPGI on five more MuJoCo tasks, nu = 0, 0.2 and 1",
         env_ids=("Hopper-v5", "Walker2d-v5", "Reacher-v5", "InvertedPendulum-v5", "InvertedDoublePendulum-v5"),
         metric="eval/episodic_return",
-        runs={f"nu={nu:g}" + (" (PPO)" if nu == 0 else ""): ("ppgi.py", {"--nu": nu}) for nu in (0.0, 0.2, 1.0)},
+        runs={_nu_label(nu): ("ppgi.py", {"--nu": nu}) for nu in (0.0, 0.2, 1.0)},
         panels={
             f"Fig. 7{p}: {env}": (env, ["nu=0 (PPO)", "nu=0.2", "nu=1"])
             for p, env in zip(
