@@ -449,6 +449,11 @@ def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_
     return (1 - nu) * ppo + b * q, aux | q_aux
 
 
+def q_term_states(buf: Buffer, key, args: Args):
+    """Alg. 2 line 20: M states from B for the Q term, drawn by eta (uniformly, or the newest M)."""
+    return buf.data.obs[sample_indices(key, buf, args.policy_batch_size, args.eta == "recent")]
+
+
 @eqx.filter_jit
 def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key, nu, b, args: Args):
     """Alg. 2 lines 20-21: pi_iters full-batch Adam steps, a fresh draw of M states from B per step by eta.
@@ -457,11 +462,10 @@ def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key
     params, static = eqx.partition(actor, eqx.is_array)
     opt, grad = optax.adam(args.policy_lr), lambda f: eqx.filter_value_and_grad(f, has_aux=True)
     ppo_args = (data.obs, data.action, logp_old, data.learning_signal, nu, args.clip_coef)
-    draw = lambda k: buf.data.obs[sample_indices(k, buf, args.policy_batch_size, args.eta == "recent")]
 
     def step(carry, k):
         params, opt_state, stopped = carry
-        actor, xq = eqx.combine(params, static), draw(k)
+        actor, xq = eqx.combine(params, static), q_term_states(buf, k, args)
         if args.mix == "sum":  # Eq. 36 as written: one loss, one Adam
             sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef)
             (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
@@ -492,9 +496,7 @@ def grad_norms(actor, critic, data: OnPolicyBatch, buf: Buffer, key, nu, args: A
     """Which term of Eq. 36 drives the policy: the norm of each term's gradient on the mean network at theta_k,
     the Q term's on the policy phase's first draw of M states. A kernel of its own, out of policy_phase's way."""
     ppo_args = (data.obs, data.action, actor.log_prob(data.obs, data.action), data.learning_signal, nu, args.clip_coef)
-    xq = buf.data.obs[
-        sample_indices(jax.random.split(key, args.pi_iters)[0], buf, args.policy_batch_size, args.eta == "recent")
-    ]
+    xq = q_term_states(buf, jax.random.split(key, args.pi_iters)[0], args)
     g_ppo, _ = eqx.filter_grad(ppo_loss, has_aux=True)(actor, *ppo_args)
     g_q, _ = eqx.filter_grad(q_loss, has_aux=True)(actor, critic, xq)
     return {
@@ -870,10 +872,10 @@ def read_config(run_dir) -> dict:
     raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
 
 
-def load_run(args: Args, argv):
+def load_run(args: Args, given):
     """--resume RUN_DIR [--total-timesteps N]: its config and checkpoint, all checked first; a larger N extends it."""
-    run_dir, given = args.resume, [a.split("=")[0] for a in argv if a.startswith("--") and not a.startswith("--resume")]
-    extend, others = "--total-timesteps" in given, [g for g in given if g != "--total-timesteps"]
+    run_dir, extend = args.resume, "--total-timesteps" in given
+    others = [g for g in given if g not in ("--resume", "--total-timesteps")]
     if others:
         own = "--resume continues a run with its own config.json (--total-timesteps may extend it)"
         raise UsageError(f"{own}; drop {others[0]}")
@@ -907,8 +909,12 @@ def load_run(args: Args, argv):
     return args, run_dir, saved
 
 
-def evaluate_saved(args: Args):
+def evaluate_saved(args: Args, given):
     """--eval-model PATH: the saved model of a run (its config.json beside it) evaluated with --seed."""
+    ignored = [g for g in given if g not in ("--eval-model", "--seed", "--n-eval-episodes")]
+    if ignored:
+        own = "--eval-model uses its run's config.json (only --seed, --n-eval-episodes apply)"
+        raise UsageError(f"{own}; drop {ignored[0]}")
     path, n = args.eval_model, args.n_eval_episodes
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
@@ -933,20 +939,14 @@ def evaluate_saved(args: Args):
 
 def main():
     args = tyro.cli(Args, default=cli_defaults(sys.argv[1:]))
-    given = [a.split("=")[0] for a in sys.argv[1:] if a.startswith("--")]
+    given = [a.split("=")[0] for a in sys.argv[1:] if a.startswith("--")]  # the flags on the command line
     try:
-        for flag in (
-            f for f in ("--eval-model", "--resume") if f in given and getattr(args, f[2:].replace("-", "_")) is None
-        ):
-            raise UsageError(f"{flag} needs a path (tyro reads None as no path)")
+        for flag in ("--eval-model", "--resume"):
+            if flag in given and getattr(args, flag[2:].replace("-", "_")) is None:
+                raise UsageError(f"{flag} needs a path (tyro reads None as no path)")
         if args.eval_model:
-            ignored = [g for g in given if g not in ("--eval-model", "--seed", "--n-eval-episodes")]
-            if ignored:
-                raise UsageError(
-                    f"--eval-model uses its run's config.json (only --seed, --n-eval-episodes apply); drop {ignored[0]}"
-                )
-            return evaluate_saved(args)
-        args, run_dir, saved = load_run(args, sys.argv[1:]) if args.resume else (check_args(args), None, None)
+            return evaluate_saved(args, given)
+        args, run_dir, saved = load_run(args, given) if args.resume else (check_args(args), None, None)
         with Run(args, run_dir, saved) as run:
             train(args, run)
     except (UsageError, Stopped) as e:

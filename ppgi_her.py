@@ -993,10 +993,10 @@ def read_config(run_dir) -> dict:
     raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
 
 
-def load_run(args: Args, argv):
+def load_run(args: Args, given):
     """--resume RUN_DIR [--total-timesteps N]: its config and checkpoint, all checked first; a larger N extends it."""
-    run_dir, given = args.resume, [a.split("=")[0] for a in argv if a.startswith("--") and not a.startswith("--resume")]
-    extend, others = "--total-timesteps" in given, [g for g in given if g != "--total-timesteps"]
+    run_dir, extend = args.resume, "--total-timesteps" in given
+    others = [g for g in given if g not in ("--resume", "--total-timesteps")]
     if others:
         own = "--resume continues a run with its own config.json (--total-timesteps may extend it)"
         raise UsageError(f"{own}; drop {others[0]}")
@@ -1030,8 +1030,12 @@ def load_run(args: Args, argv):
     return args, run_dir, saved
 
 
-def evaluate_saved(args: Args):
+def evaluate_saved(args: Args, given):
     """--eval-model PATH: the saved model of a run (its config.json beside it) evaluated with --seed."""
+    ignored = [g for g in given if g not in ("--eval-model", "--seed", "--n-eval-episodes")]
+    if ignored:
+        own = "--eval-model uses its run's config.json (only --seed, --n-eval-episodes apply)"
+        raise UsageError(f"{own}; drop {ignored[0]}")
     path, n = args.eval_model, args.n_eval_episodes
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
@@ -1056,20 +1060,14 @@ def evaluate_saved(args: Args):
 
 def main():
     args = tyro.cli(Args, default=cli_defaults(sys.argv[1:]))
-    given = [a.split("=")[0] for a in sys.argv[1:] if a.startswith("--")]
+    given = [a.split("=")[0] for a in sys.argv[1:] if a.startswith("--")]  # the flags on the command line
     try:
-        for flag in (
-            f for f in ("--eval-model", "--resume") if f in given and getattr(args, f[2:].replace("-", "_")) is None
-        ):
-            raise UsageError(f"{flag} needs a path (tyro reads None as no path)")
+        for flag in ("--eval-model", "--resume"):
+            if flag in given and getattr(args, flag[2:].replace("-", "_")) is None:
+                raise UsageError(f"{flag} needs a path (tyro reads None as no path)")
         if args.eval_model:
-            ignored = [g for g in given if g not in ("--eval-model", "--seed", "--n-eval-episodes")]
-            if ignored:
-                raise UsageError(
-                    f"--eval-model uses its run's config.json (only --seed, --n-eval-episodes apply); drop {ignored[0]}"
-                )
-            return evaluate_saved(args)
-        args, run_dir, saved = load_run(args, sys.argv[1:]) if args.resume else (check_args(args), None, None)
+            return evaluate_saved(args, given)
+        args, run_dir, saved = load_run(args, given) if args.resume else (check_args(args), None, None)
         with Run(args, run_dir, saved) as run:
             train(args, run)
     except (UsageError, Stopped) as e:
