@@ -53,7 +53,7 @@ class Args:
     env_id: str = "FetchPush-v4"
     """a gymnasium-robotics goal task: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide (-v2/-v3 run as -v4)"""
     total_timesteps: int | None = None
-    """total env steps of training, rounded down to whole cycles; default 2M (--fast-settings: 600k, FetchReach 20k)"""
+    """total env steps, rounded down to whole cycles; default 600k, FetchReach 20k (--thesis-settings: 2M)"""
     num_envs: int | None = None
     """env processes stepped in parallel; default: the largest divisor of episodes-per-cycle <= CPU count"""
     save_model: bool = False
@@ -75,10 +75,11 @@ class Args:
     wandb_entity: str | None = None
     """the W&B team or user; default: yours"""
 
-    fast_settings: bool = False
-    """not the thesis': the configuration measured to learn FetchPush at nu = 0.8 on one 2-core machine as the
-    defaults (2-episode cycles, batch 1024, --mix update, target clip, action penalty 1, strong exploration, 20-episode
-    evaluations every 10k steps, 600k steps); flags given beside it still win"""
+    thesis_settings: bool = False
+    """the settings of the thesis' experiments (Sec. 5.3, 6.3, App. A.3 and its code) as the defaults: 50-episode
+    cycles, batch 4096 (FetchReach 1024), Eq. 36 as one loss, a trained sigma, no target clip, action penalty or strong
+    exploration, 10-episode evaluations every 16 (10) cycles, 2M steps; flags given beside it still win. Without it the
+    defaults are those measured to learn FetchPush at nu = 0.8 (README)"""
 
     # Algorithm 2 / Sec. 5.3
     nu: float | None = None
@@ -101,25 +102,25 @@ class Args:
     """discount factor"""
     gae_lambda: float = 0.95
     """GAE lambda (thesis A.3; the original HER code used 0.97)"""
-    episodes_per_cycle: int = 50
-    """episodes E collected per cycle (Sec. 5.3: 50 x 50 steps = 2500 transitions for PPO)"""
+    episodes_per_cycle: int = 2
+    """episodes E collected per cycle: 40 critic and policy steps per 100 env steps (measured; Sec. 5.3: 50)"""
     cycles_per_epoch: int | None = None
-    """cycles per epoch (evaluation every epoch); default 10 FetchReach (Fig. 8), 16 others; fast settings: 10k steps"""
+    """cycles per epoch (evaluation every epoch); default 10k steps, FetchReach 2k (thesis: 16 cycles, FetchReach 10)"""
     buffer_size: int = 1_000_000
     """replay buffer capacity in transitions (the thesis' 4 workers held 4 x 1e6)"""
     critic_iters: int = 40
     """critic minibatch steps per cycle (Sec. 5.3; Appendix A.3 says 80, the original code used 40)"""
     batch_size: int | None = None
-    """batch N (critic) = M (Q term); default 4096, FetchReach 1024: 4 MPI workers x 1024 / 256 (Sec. 6.3.3)"""
+    """batch N (critic) = M (Q term); default 1024 (thesis: 4096, FetchReach 1024: 4 MPI workers x 1024 / 256)"""
     critic_lr: float = 1e-3
     """Adam learning rate of the off-policy critic Q_w"""
     polyak: float = 0.95
     """target network w' <- rho w' + (1 - rho) w, once per cycle (Alg. 2 line 11)"""
-    clip_target: bool = False
-    """clip the critic target to [-1/(1-gamma), 0], as DDPG+HER clips its returns (not in the thesis; off)"""
-    action_l2: float = 0.0
-    """C * mean(mu^2) over the Q-term states, in the Q term's loss: DDPG+HER's action penalty (not in the thesis)"""
-    mix: Literal["sum", "update"] = "sum"
+    clip_target: bool = True
+    """clip the critic target to [-1/(1-gamma), 0], as DDPG+HER clips its returns (not in the thesis)"""
+    action_l2: float = 1.0
+    """C * mean(mu^2) over the Q-term states, in the Q term's loss: DDPG+HER's action penalty (not in the thesis: 0)"""
+    mix: Literal["sum", "update"] = "update"
     """Eq. 36's two terms: `sum`, one loss and one Adam (the thesis); `update`, each term its own Adam and the
     step (1 - nu) Adam(grad PPO) + nu Adam(grad Q), so that nu is each term's share of the step (not in the thesis)"""
     policy_lr: float = 3e-4
@@ -139,14 +140,14 @@ class Args:
     """full-batch V steps per cycle (the original HER code used 40; Appendix A.3 says 80)"""
     policy_std: float = 0.4
     """initial std of the Gaussian policy (Sec. 6.3.3 found 0.4 best; the original code started at exp(-0.9))"""
-    learn_std: bool = True
-    """train log sigma with the PPO term (the original HER code); --no-learn-std keeps Sec. 4.2's constant sigma"""
+    learn_std: bool = False
+    """train log sigma with the PPO term (the original HER code); off: Sec. 4.2's constant sigma"""
     normalise: bool = True
     """standardise the networks' inputs by running mean and std (App. A.4); --no-normalise is Fig. 15's ablation"""
-    strong_exploration: bool = False
+    strong_exploration: bool = True
     """Appendix A.5: with probability 0.2 a uniform random action, else a Gaussian sample with std 0.6"""
-    n_eval_episodes: int = 10
-    """evaluation episodes with the deterministic mean action, every epoch and at the end"""
+    n_eval_episodes: int = 50
+    """evaluation episodes with the deterministic mean action, every epoch and at the end (thesis: 10)"""
 
 
 # Range tables (checked first), and the update round of Alg. 2
@@ -158,13 +159,13 @@ steps_per_round = lambda args: args.episodes_per_cycle * gym.spec(args.env_id).m
 # Not the thesis': measured on FetchPush at nu = 0.8 on one 2-core machine, where the thesis' settings (the defaults)
 # stay at chance through 4M steps (its own Table 2: at most 0.23 after 100 epochs). Each term of Eq. 36 its own Adam
 # (--mix update), short cycles, and DDPG+HER's target clip and action penalty: first eval >= 0.9 at 190k-350k steps.
-FAST_SETTINGS = dict(episodes_per_cycle=2, clip_target=True, action_l2=1.0, mix="update", strong_exploration=True)
-FAST_SETTINGS |= dict(n_eval_episodes=20, fast_settings=True)
+THESIS_SETTINGS = dict(episodes_per_cycle=50, clip_target=False, action_l2=0.0, mix="sum", strong_exploration=False)
+THESIS_SETTINGS |= dict(learn_std=True, n_eval_episodes=10, thesis_settings=True)
 
 
 def cli_defaults(argv) -> Args:
-    """The defaults the command line starts from: the thesis', or with --fast-settings the measured ones."""
-    return replace(Args(), **FAST_SETTINGS) if "--fast-settings" in argv else Args()
+    """The defaults the command line starts from: the measured ones, or with --thesis-settings the thesis'."""
+    return replace(Args(), **THESIS_SETTINGS) if "--thesis-settings" in argv else Args()
 
 
 def resolve_args(args: Args) -> Args:
@@ -172,7 +173,7 @@ def resolve_args(args: Args) -> Args:
     env_id = resolve_env_id(args.env_id)
     reach, E, T = env_id.startswith("FetchReach"), args.episodes_per_cycle, gym.spec(env_id).max_episode_steps
     num_envs = args.num_envs or max(d for d in range(1, min(E, os.cpu_count() or 1) + 1) if E % d == 0)
-    if not args.fast_settings:  # batch: 4 MPI workers x 256 / 1024 (Sec. 6.3.3); epochs of 10 / 16 cycles
+    if args.thesis_settings:  # batch: 4 MPI workers x 256 / 1024 (Sec. 6.3.3); epochs of 10 / 16 cycles
         batch_size, cycles, total = (1024, 10, 2_000_000) if reach else (4096, 16, 2_000_000)
     else:  # an evaluation every 2k / 10k steps
         batch_size, cycles, total = 1024, (2000 if reach else 10_000) // (E * T) or 1, (20_000 if reach else 600_000)

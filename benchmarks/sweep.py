@@ -2,7 +2,7 @@
 
 An experiment is data (EXPERIMENTS below): named runs (a script and its flags), the panels of the thesis
 figure they go into, and its budgets: `small` (fits this 2-core machine), `full` (the thesis' epochs and
-seeds, for a cluster) and, for the FetchPush questions, `fast` (ppgi_her.py --fast-settings). Each run is the
+seeds, for a cluster) and, for the FetchPush questions, `fast` (ppgi_her.py's own defaults). Each run is the
 plain script with flags, run as a subprocess in its own folder; the runs go through submitit (its local executor
 here, Slurm on a cluster).
 
@@ -12,7 +12,7 @@ here, Slurm on a cluster).
     python benchmarks/sweep.py fig7 --budget small                  # Fig. 7, five more MuJoCo tasks
     python benchmarks/sweep.py fig12 --budget small                 # Fig. 12a/12b (and 11's batch 1024)
     python benchmarks/sweep.py fig9 fig11 fig13 fig15 tables        # Fig. 9, 11, 13, 15 and Tables 1-2
-    python benchmarks/sweep.py fig12 fig13 --budget fast            # the same questions with --fast-settings
+    python benchmarks/sweep.py fig12 fig13 --budget fast            # the same questions at ppgi_her.py's defaults
     python benchmarks/sweep.py fig10 --budget small                 # models for Fig. 10 (then gripper_paths.py)
     python benchmarks/sweep.py fig8 --budget full --cluster slurm --partition gpu --timeout-min 2880
     python benchmarks/sweep.py fig8 --budget small --collect-only   # re-collect the CSV and re-plot
@@ -87,7 +87,8 @@ class Experiment:
 # converge). `small` uses 10 episodes per cycle and 4 cycles per epoch: five times more critic/policy
 # updates per env step (40 of each per 500 steps), which is what lets nu = 0.4 converge within 70k steps
 # (README, Measured figures). Evaluation every epoch = every 2000 steps.
-_FETCH_SMALL = {"--episodes-per-cycle": 10, "--cycles-per-epoch": 4}
+_THESIS = {"--thesis-settings": None}  # ppgi_her.py's defaults are not the thesis': its figures run with this flag
+_FETCH_SMALL = {**_THESIS, "--episodes-per-cycle": 10, "--cycles-per-epoch": 4}
 
 # Fig. 10 draws policies at points of one run: keep a model snapshot (RUN_DIR/models/model_<step>.eqx) every
 # 5 epochs, and the final model.
@@ -117,11 +118,11 @@ _LOCO = {
 
 # The complex Fetch tasks at the thesis' settings: `small` as fig12 small, `full` 100 epochs (Fig. 9, Tables 1-2)
 _PUSH_SMALL = {"--total-timesteps": 40_000, **_FETCH_SMALL}
-_EPOCHS_100 = {"--total-timesteps": 4_000_000}
+_EPOCHS_100 = {**_THESIS, "--total-timesteps": 4_000_000}
 _COMPLEX = ("FetchPickAndPlace-v4", "FetchPush-v4")
 
-# `fast`: ppgi_her.py's --fast-settings (2-episode cycles, one Adam per term of Eq. 36, ...; README), 600k steps
-_FAST = Budget((1, 2, 3), {"--fast-settings": None, "--total-timesteps": 600_000}, "--fast-settings, 600k steps")
+# `fast`: ppgi_her.py's own defaults (2-episode cycles, one Adam per term of Eq. 36, ...; README), 600k steps
+_FAST = Budget((1, 2, 3), {"--total-timesteps": 600_000}, "ppgi_her.py's measured defaults, 600k steps")
 
 
 def _tables_runs():
@@ -165,7 +166,7 @@ EXPERIMENTS = {
             ),
             "full": Budget(
                 (1, 2, 3, 4, 5),
-                {"--total-timesteps": 1_250_000},
+                {**_THESIS, "--total-timesteps": 1_250_000},
                 "thesis: 50 epochs of 10 cycles x 50 episodes, batch 256 on each of 4 workers (1024), 5 seeds",
             ),
         },
@@ -246,7 +247,7 @@ EXPERIMENTS = {
             ),
             "full": Budget(
                 (1, 2, 3),
-                {"--total-timesteps": 40_000_000, "--batch-size": 4096},
+                {**_THESIS, "--total-timesteps": 40_000_000, "--batch-size": 4096},
                 "thesis: 1000 epochs of 16 cycles x 50 episodes, batch 1024 on each of 4 workers, 3 seeds",
             ),
             "fast": _FAST,
@@ -292,7 +293,9 @@ EXPERIMENTS = {
         },
         budgets={
             "small": Budget((1, 2, 3), _PUSH_SMALL, "10 episodes x 4 cycles per epoch, 40k steps, 3 seeds"),
-            "full": Budget((1, 2, 3), {"--total-timesteps": 40_000_000}, "thesis: 1000 epochs of 40k steps, 3 seeds"),
+            "full": Budget(
+                (1, 2, 3), {**_THESIS, "--total-timesteps": 40_000_000}, "thesis: 1000 epochs of 40k steps, 3 seeds"
+            ),
         },
     ),
     # Sec. 6.3.5: nu = 1 for 400 epochs, then -0.2 every 100 epochs, nu = 0 from epoch 800 to 1000. The small
@@ -313,11 +316,12 @@ EXPERIMENTS = {
             "fast": Budget(
                 (1, 2, 3),
                 {**_FAST.flags, "--nu-hold-epochs": 24, "--nu-step-every": 6},
-                "--fast-settings, 60 epochs of 10k steps: nu = 1 for 24 epochs, then -0.2 every 6",
+                "the measured defaults, 60 epochs of 10k steps: nu = 1 for 24 epochs, then -0.2 every 6",
             ),
             "full": Budget(
                 (1, 2, 3),
                 {
+                    **_THESIS,
                     "--total-timesteps": 40_000_000,
                     "--batch-size": 4096,
                     "--nu-hold-epochs": 400,
@@ -339,7 +343,9 @@ EXPERIMENTS = {
         panels={"Fig. 15: FetchReach-v4": ("FetchReach-v4", ["moving-average normalisation", "no normalisation"])},
         budgets={
             "small": Budget((1, 2, 3), {"--total-timesteps": 70_000, **_FETCH_SMALL}, "as fig8 small"),
-            "full": Budget((1, 2, 3, 4, 5), {"--total-timesteps": 1_250_000}, "as fig8 full (50 epochs), 5 seeds"),
+            "full": Budget(
+                (1, 2, 3, 4, 5), {**_THESIS, "--total-timesteps": 1_250_000}, "as fig8 full (50 epochs), 5 seeds"
+            ),
         },
     ),
     "tables": Experiment(
@@ -408,7 +414,7 @@ EXPERIMENTS = {
             ),
             "full": Budget(
                 (1,),
-                {"--total-timesteps": 4_000_000},
+                {**_THESIS, "--total-timesteps": 4_000_000},
                 "nu=1, std 0.6, batch 256 x 4 workers, 1600 cycles of 2500 steps, snapshots every 100 cycles",
             ),
         },

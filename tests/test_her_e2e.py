@@ -108,15 +108,15 @@ BAD_INPUTS = [
     (["--env-id", "NoSuchEnv-v1"], "unknown env id 'NoSuchEnv-v1'"),
     (["--env-id", "HalfCheetah-v5"], "not a Fetch goal task"),
     (["--total-timesteps", "0"], "--total-timesteps must be positive"),
-    (["--total-timesteps", "1000"], "--total-timesteps 1000 is below one cycle (2500 steps)"),
-    (["--fast-settings", "--total-timesteps", "50"], "--total-timesteps 50 is below one cycle (100 steps)"),
+    (["--thesis-settings", "--total-timesteps", "1000"], "--total-timesteps 1000 is below one cycle (2500 steps)"),
+    (["--total-timesteps", "50"], "--total-timesteps 50 is below one cycle (100 steps)"),
     (["--env-id", "FetchPush-v2", "--total-timesteps", "50"], "below one cycle"),  # no notice before the error
     (["--batch-size", "0"], "--batch-size must be positive"),
     (["--num-envs", "-2"], "--num-envs must be positive"),
     (["--num-envs", "3"], "must be a multiple of --num-envs"),
     (["--episodes-per-cycle", "0"], "--episodes-per-cycle must be positive"),
     (["--critic-iters", "0"], "--critic-iters must be positive"),
-    (["--buffer-size", "100"], "must hold one cycle"),
+    (["--buffer-size", "99"], "--buffer-size 99 must hold one cycle (100 transitions)"),
     (["--seed", "-1"], "--seed must be in [0, 2^32), got -1"),
     (["--critic-lr", "inf"], "--critic-lr must be positive and finite, got inf"),
     (["--exp-name", "a/b"], "--exp-name must be 1-64 letters"),
@@ -183,13 +183,13 @@ FLIPPED = [  # (flag, a column the option changes in the first rows)
 
 def test_each_option_changes_the_run(run, tmp_path):
     base_dir = tmp_path / "base"
-    base_dir.mkdir()  # --fast-settings: every option below on
-    assert run("ppgi_her.py", "--env-id", "FetchPush-v4", "--fast-settings", *TINY, cwd=base_dir).returncode == 0
+    base_dir.mkdir()  # the defaults: every option below on
+    assert run("ppgi_her.py", "--env-id", "FetchPush-v4", *TINY, cwd=base_dir).returncode == 0
     base = progress(base_dir)
     assert all(float(r["losses/q_target_max"]) <= 0 for r in base)  # the default clips targets to [-1/(1-g), 0]
     for flags, column in FLIPPED:
         cwd = tmp_path / flags[0].strip("-")
         cwd.mkdir()
-        p = run("ppgi_her.py", "--env-id", "FetchPush-v4", "--fast-settings", *TINY, *flags, cwd=cwd)
+        p = run("ppgi_her.py", "--env-id", "FetchPush-v4", *TINY, *flags, cwd=cwd)
         assert p.returncode == 0, p.stderr
         assert [r[column] for r in progress(cwd)] != [r[column] for r in base], flags

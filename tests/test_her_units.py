@@ -216,7 +216,7 @@ def run_policy_phase(seed, iters, lr, nu, mix="sum", **flags):
     data = H.OnPolicyBatch(obs, goal, np.asarray(a), np.asarray(adv))
     q_obs, q_goal = np.repeat(obs[None, :32], iters, 0), np.repeat(goal[None, :32], iters, 0)
     args, opt_state = (
-        H.Args(policy_lr=lr, mix=mix, action_l2=0.0, **flags),
+        H.Args(**{"policy_lr": lr, "mix": mix, "action_l2": 0.0, "learn_std": True, **flags}),
         H.optax.adam(lr).init(H.eqx.filter(actor, H.eqx.is_array)),
     )
     opt_state = opt_state if mix == "sum" else (opt_state, opt_state)

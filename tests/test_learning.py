@@ -24,8 +24,8 @@ def first_step_reaching(rows, column, threshold):
     return next((int(r["global_step"]) for r in rows if r[column] != "" and float(r[column]) >= threshold), None)
 
 
-def test_hindsight_ppgi_solves_fetch_reach_with_fast_settings(tmp_path):
-    args = ["--env-id", "FetchReach-v4", "--fast-settings", "--seed", "1", "--total-timesteps", "10000"]
+def test_hindsight_ppgi_solves_fetch_reach_with_its_defaults(tmp_path):
+    args = ["--env-id", "FetchReach-v4", "--seed", "1", "--total-timesteps", "10000"]
     p = run_script("ppgi_her.py", args, tmp_path, timeout=900)
     assert p.returncode == 0, p.stderr
     rows = progress(tmp_path)

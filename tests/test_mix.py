@@ -37,7 +37,7 @@ def phase(module, nu, mix, iters, lr=1e-3, b=None, seed=0):
         mix=mix,
         pi_iters=iters,
         target_kl=1e9,
-        **(dict(action_l2=0.0) if her else dict(eta="recent", policy_batch_size=M)),
+        **(dict(action_l2=0.0, learn_std=True) if her else dict(eta="recent", policy_batch_size=M)),
     )
     init = module.optax.adam(lr).init(eqx.filter(actor, eqx.is_array))
     opt_state = init if mix == "sum" else (init, init)

@@ -13,7 +13,7 @@ import pytest
 from conftest import TINY, run_script
 
 CASES = [  # (script, args, the message's key part, extra environment)
-    ("ppgi_her.py", ["--env-id", "FetchPush-v2", "--total-timesteps", "50"], "below one cycle (2500 steps)", {}),
+    ("ppgi_her.py", ["--env-id", "FetchPush-v2", "--total-timesteps", "50"], "below one cycle (100 steps)", {}),
     ("ppgi_her.py", ["--seed", "-1"], "--seed must be in [0, 2^32), got -1", {}),
     ("ppgi_her.py", [*TINY["ppgi_her.py"], "--checkpoint-every", "-1"], "--checkpoint-every must be >= 0", {}),
     ("ppgi.py", ["--env-id", "Hopper"], "unknown env id 'Hopper'", {}),

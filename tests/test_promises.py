@@ -49,15 +49,27 @@ def tensorboard_steps(run_dir, tag):
     return steps, purges
 
 
+def written_steps(run_dir):
+    """The charts/nu steps in the event file so far (a record still being written is no step yet)."""
+    from google.protobuf.message import DecodeError  # noqa: PLC0415
+
+    try:
+        return tensorboard_steps(run_dir, "charts/nu")[0]
+    except (struct.error, DecodeError, OSError):  # a partial record at the end, or no event file yet
+        return []
+
+
 def test_resume_after_sigkill_purges_tensorboard_past_the_checkpoint(tmp_path, her_curve):
     script, extra, expected = "ppgi_her.py", ["--checkpoint-every", "4"], her_curve  # checkpoints at step 800
     cwd = tmp_path / "killed"
     cwd.mkdir()
     proc = start(script, [*LONG[script], *extra], cwd)
     wait_for_rows(cwd, 10, proc)  # rows past the checkpoint of step 800, logged to TensorBoard too
+    run_dir = only_run(cwd)
+    while proc.poll() is None and max(written_steps(run_dir), default=0) <= 800:  # its writer thread may lag
+        time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.communicate()
-    run_dir = only_run(cwd)
     before, _ = tensorboard_steps(run_dir, "charts/nu")
     assert max(before) > 800
     p = run_script(script, ["--resume", os.path.relpath(run_dir, cwd)], cwd)
@@ -187,10 +199,9 @@ def test_track_continues_the_same_wandb_run_on_resume(tmp_path):
 def test_num_envs_defaults_to_the_largest_divisor_of_a_round_up_to_the_cpu_count(monkeypatch, cpus, expected):
     monkeypatch.setattr(os, "cpu_count", lambda: cpus)
     assert ppgi.resolve_args(ppgi.Args(env_id="Hopper-v5")).num_envs == expected  # 4000 steps an epoch
-    args = ppgi_her.Args(env_id="FetchReach-v4")
-    assert ppgi_her.resolve_args(args).num_envs == {3: 2, 4: 2, 16: 10}.get(cpus, expected)  # 50 episodes
-    fast = ppgi_her.Args(env_id="FetchReach-v4", fast_settings=True, episodes_per_cycle=2)
-    assert ppgi_her.resolve_args(fast).num_envs == min(expected, 2)  # 2 episodes
+    thesis = ppgi_her.Args(env_id="FetchReach-v4", thesis_settings=True, episodes_per_cycle=50)
+    assert ppgi_her.resolve_args(thesis).num_envs == {3: 2, 4: 2, 16: 10}.get(cpus, expected)  # 50 episodes
+    assert ppgi_her.resolve_args(ppgi_her.Args(env_id="FetchReach-v4")).num_envs == min(expected, 2)  # 2 episodes
 
 
 @pytest.mark.parametrize(

@@ -110,6 +110,8 @@ def test_every_experiment_runs_flags_the_scripts_accept():
                 args = tyro.cli(module.Args, args=argv, default=module.cli_defaults(argv))
                 args = module.check_args(args)
                 assert args.env_id.endswith("-v4") or args.env_id.endswith("-v5"), (name, budget, r.label)
+                if r.script == "ppgi_her.py":  # the thesis' figures at its settings; `fast` at the script's defaults
+                    assert args.thesis_settings == (budget != "fast"), (name, budget, r.label)
                 checked.add((name, budget))
     assert {(n, b) for n, e in sweep.EXPERIMENTS.items() for b in e.budgets} == checked
     fig5 = sweep.EXPERIMENTS["fig5"]
