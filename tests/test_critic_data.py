@@ -29,7 +29,8 @@ def progress(cwd):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_the_buffer_holds_the_sampled_action_where_it_leaves_the_box(run, tmp_path, script):
-    p = run(script, *TINY[script], "--policy-std", "3")  # most samples leave the action box [-1, 1]
+    own = ["--no-strong-exploration"] if script == "ppgi_her.py" else []  # App. A.5's sampling ignores sigma
+    p = run(script, *TINY[script], "--policy-std", "3", *own)  # most samples leave the action box [-1, 1]
     assert p.returncode == 0, p.stderr
     (ckpt,) = glob.glob(os.path.join(tmp_path, "runs", "*", "checkpoint.ckpt"))
     arrays = pickle.load(open(ckpt, "rb"))["arrays"]  # the leaves of (Learner, B): B's fields come last
