@@ -156,9 +156,9 @@ POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_ite
 NON_NEGATIVE, FRACTIONS = ["her_k", "checkpoint_every", "action_l2"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
 ROUND = "cycle"
 steps_per_round = lambda args: args.episodes_per_cycle * gym.spec(args.env_id).max_episode_steps
-# Not the thesis': measured on FetchPush at nu = 0.8 on one 2-core machine, where the thesis' settings (the defaults)
-# stay at chance through 4M steps (its own Table 2: at most 0.23 after 100 epochs). Each term of Eq. 36 its own Adam
-# (--mix update), short cycles, and DDPG+HER's target clip and action penalty: first eval >= 0.9 at 190k-350k steps.
+# The defaults above are not the thesis': measured on FetchPush at nu = 0.8 on one 2-core machine (first eval >= 0.9
+# at 180k-280k steps), where the thesis' settings below stay at chance through 4M steps (its own Table 2: at most 0.23
+# after 100 epochs). --thesis-settings swaps these in; flags given beside it still win.
 THESIS_SETTINGS = dict(episodes_per_cycle=50, clip_target=False, action_l2=0.0, mix="sum", strong_exploration=False)
 THESIS_SETTINGS |= dict(learn_std=True, n_eval_episodes=10, thesis_settings=True)
 
@@ -572,8 +572,8 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
             (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
             updates, new_opt_state = opt.update(grads, opt_state, params)
             if args.kl_stop == "ppo":  # the step the Q term alone would take, once the KL stop has halted PPO's
-                (_, q_aux), g_q = grad(q_loss)(actor, critic, xq, args.action_l2)
-                u_q, s_q = opt.update(jax.tree.map(lambda g: b * g, g_q), opt_state, params)
+                _, g_q = grad(q_loss)(actor, critic, xq, args.action_l2)
+                q_only = opt.update(jax.tree.map(lambda g: b * g, g_q), opt_state, params)
         else:  # each term its own Adam, their steps mixed by the weights of Eq. 36: Adam's normalisation of the
             # summed gradient would give the larger term the step (on sparse rewards the unit-scale PPO noise),
             # whatever nu says. nu = 0 is PPO's step exactly, nu = 1 the Q term's.
@@ -582,14 +582,18 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
             u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
             u_q, s_q = opt.update(g_q, opt_state[1], params)
             updates, new_opt_state = jax.tree.map(lambda u, v: (1 - nu) * u + b * v, u_ppo, u_q), (s_ppo, s_q)
-            u_q, s_q = jax.tree.map(lambda v: b * v, u_q), (opt_state[0], s_q)
+            q_only = jax.tree.map(lambda v: b * v, u_q), (opt_state[0], s_q)  # the Q term's step alone
             loss, aux = (1 - nu) * ppo + b * q, aux | q_aux
         stopped = stopped | ((aux["approx_kl"] > args.target_kl) & (nu < 1))
         mean_only = lambda u: eqx.tree_at(lambda u: u.log_std, u, replace_fn=jnp.zeros_like)
         # Sec. 4.2's sigma is a constant: with --no-learn-std no step moves it
         new = (eqx.apply_updates(params, updates if args.learn_std else mean_only(updates)), new_opt_state)
         # the Q term moves the mean only (in --mix sum, Adam's momentum would carry log sigma on)
-        halted = (params, opt_state) if args.kl_stop == "both" else (eqx.apply_updates(params, mean_only(u_q)), s_q)
+        halted = (
+            (params, opt_state)
+            if args.kl_stop == "both"
+            else (eqx.apply_updates(params, mean_only(q_only[0])), q_only[1])
+        )
         params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), halted, new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
 

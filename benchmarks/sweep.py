@@ -139,6 +139,9 @@ def _tables_runs():
     return runs
 
 
+_TABLES = _tables_runs()
+
+
 EXPERIMENTS = {
     "fig8": Experiment(
         title="Fig. 8: hindsight PPGI on FetchReach-v4, nu sweep with and without HER",
@@ -352,8 +355,8 @@ EXPERIMENTS = {
         title="Tables 1-2 (App. A.5): hindsight PPGI at nu = 1, critic lr x batch x std / SE, 100 epochs",
         env_ids=_COMPLEX,
         metric="eval/success_rate",
-        runs=_tables_runs(),
-        panels={f"Table {i + 1}: {env}": (env, list(_tables_runs())) for i, env in enumerate(_COMPLEX)},
+        runs=_TABLES,
+        panels={f"Table {i + 1}: {env}": (env, list(_TABLES)) for i, env in enumerate(_COMPLEX)},
         budgets={
             "small": Budget((1,), _PUSH_SMALL, "10 episodes x 4 cycles per epoch, 40k steps, 1 seed"),
             "full": Budget((1, 2, 3, 4, 5), _EPOCHS_100, "thesis: 100 epochs, 5 seeds (3 where its captions say)"),
