@@ -483,8 +483,12 @@ def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key
         params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), (params, opt_state), new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
 
+    def step_or_skip(carry, k):  # once the KL stop has halted the update, a step moves nothing: skip its compute
+        skipped = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(step, carry, k)[1])
+        return lax.cond(carry[2], lambda carry, _: (carry, skipped), step, carry, k)
+
     keys = jax.random.split(key, args.pi_iters)
-    (params, opt_state, _), (loss, aux, active) = lax.scan(step, (params, opt_state, jnp.array(False)), keys)
+    (params, opt_state, _), (loss, aux, active) = lax.scan(step_or_skip, (params, opt_state, jnp.array(False)), keys)
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
     stats |= dict(approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)

@@ -597,7 +597,12 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
         params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), halted, new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
 
-    (params, opt_state, _), (loss, aux, active) = lax.scan(step, (params, opt_state, jnp.array(False)), (q_obs, q_goal))
+    def step_or_skip(carry, qs):  # once the KL stop has halted both terms, a step moves nothing: skip its compute
+        skipped = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(step, carry, qs)[1])
+        return lax.cond(carry[2], lambda carry, _: (carry, skipped), step, carry, qs)
+
+    body = step_or_skip if args.kl_stop == "both" else step
+    (params, opt_state, _), (loss, aux, active) = lax.scan(body, (params, opt_state, jnp.array(False)), (q_obs, q_goal))
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
     stats |= dict(approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)

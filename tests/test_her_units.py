@@ -244,6 +244,19 @@ def test_kl_early_stop_when_nu_below_one():
     assert 0 < int(st["pi_iters"]) < 40 and float(st["approx_kl"]) > 0.01  # the KL that stopped it is logged
 
 
+def test_steps_after_the_kl_stop_move_nothing():
+    """A phase that the KL stop halted after n steps leaves the actor as a phase of n steps without a stop would:
+    the step that crossed the threshold is undone and the later ones are skipped, not merely left unlogged.
+    Defect it fails on: the crossing step's update kept (the jnp.where on `stopped` dropped)."""
+    for mix in ("sum", "update"):
+        *_, halted, st = run_policy_phase(4, 40, 3e-2, 0.5, mix)
+        n = int(st["pi_iters"])
+        assert 0 < n < 40, mix
+        *_, plain, st_n = run_policy_phase(4, n, 3e-2, 0.5, mix, target_kl=1e9)
+        assert int(st_n["pi_iters"]) == n, mix
+        np.testing.assert_allclose(np.asarray(flat(halted)), np.asarray(flat(plain)), rtol=1e-6, atol=1e-7, err_msg=mix)
+
+
 def test_kl_stop_ppo_halts_the_ppo_term_and_lets_the_q_term_go_on():
     """--kl-stop ppo: the KL stop ends the PPO term's steps at the same step as --kl-stop both, and the Q term takes
     the rest of the 40, climbing Q further while log sigma (which only PPO moves) stays where PPO left it.

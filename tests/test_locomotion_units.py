@@ -167,6 +167,41 @@ def test_eta_random_draws_from_the_whole_filled_buffer_only(module):
     assert set(np.asarray(module.sample_indices(jax.random.PRNGKey(1), full, 5000)).tolist()) == set(range(50))
 
 
+def policy_phase_on(module, iters, mix, target_kl):
+    """One policy phase (nu = 0.5, big steps) on random data; eta = recent, so every step draws the same M states
+    whatever the number of steps."""
+    actor, critic, x, a, _, signal, _ = setup(module, 4)
+    args = module.Args(policy_lr=3e-2, pi_iters=iters, mix=mix, target_kl=target_kl, eta="recent", policy_batch_size=32)
+    opt = module.optax.adam(args.policy_lr).init(eqx.filter(actor, eqx.is_array))
+    data = module.OnPolicyBatch(x, a, signal)
+    nu = jnp.float32(0.5)
+    new, _, stats = module.policy_phase(
+        actor,
+        opt if mix == "sum" else (opt, opt),
+        critic,
+        data,
+        filled_buffer(module, 50, 50),
+        jax.random.PRNGKey(0),
+        nu,
+        nu,
+        args,
+    )
+    return new, int(stats["pi_iters"])
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+@pytest.mark.parametrize("mix", ["sum", "update"])
+def test_steps_after_the_kl_stop_move_nothing(module, mix):
+    """A phase that the KL stop halted after n steps leaves the actor as a phase of n steps without a stop would:
+    the step that crossed 1.5 x target_kl is undone and the later ones are skipped, not merely left unlogged.
+    Defect it fails on: the crossing step's update kept (the jnp.where on `stopped` dropped)."""
+    halted, n = policy_phase_on(module, 80, mix, 0.01)
+    assert 0 < n < 80
+    plain, n_plain = policy_phase_on(module, n, mix, 1e9)
+    assert n_plain == n
+    np.testing.assert_allclose(np.asarray(flat(halted)), np.asarray(flat(plain)), rtol=1e-6, atol=1e-7)
+
+
 # ---------------------------------------------------------------- terminal handling
 @pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
 def test_q_target_bootstraps_through_truncation_but_not_termination(module):
