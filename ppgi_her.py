@@ -444,13 +444,17 @@ def sample_indices(buf: EpisodeBuffer, rng, n, recent=False):
 def her_sample(buf: EpisodeBuffer, ep, t, rng, future_p, compute_reward) -> Transition:
     """Alg. 1 / Eq. 38, `future`: with probability future_p the goal becomes the achieved goal after a step
     t' >= t of the same episode, and the reward is recomputed; otherwise the env's goal and reward are kept."""
+    T = buf.rewards.shape[1]
     relabel = rng.random(len(ep)) < future_p
-    future = t + 1 + (rng.random(len(ep)) * (buf.rewards.shape[1] - t)).astype(np.int64)  # ag index t'+1, t' >= t
-    goal = np.where(relabel[:, None], buf.ag[ep, future], buf.g[ep, t])
-    reward = buf.rewards[ep, t].copy()
+    future = t + 1 + (rng.random(len(ep)) * (T - t)).astype(np.int64)  # ag index t'+1, t' >= t
+    # rows of the arrays flattened over (episode, step): np.take there is ~7x faster than 2-D fancy indexing
+    row = lambda x, i: np.take(x.reshape(-1, *x.shape[2:]), i, axis=0)
+    s, a = ep * (T + 1) + t, ep * T + t  # the flat index into the T+1-step arrays (obs, ag) and the T-step ones
+    goal = np.where(relabel[:, None], row(buf.ag, ep * (T + 1) + future), row(buf.g, a))
+    reward = row(buf.rewards, a)
     if relabel.any():
-        reward[relabel] = compute_reward(buf.ag[ep[relabel], t[relabel] + 1], goal[relabel], None)
-    return Transition(buf.obs[ep, t], goal, buf.actions[ep, t], reward.astype(np.float32), buf.obs[ep, t + 1])
+        reward[relabel] = compute_reward(row(buf.ag, s[relabel] + 1), goal[relabel], None)
+    return Transition(row(buf.obs, s), goal, row(buf.actions, a), reward.astype(np.float32), row(buf.obs, s + 1))
 
 
 def sample_batches(buf, rng, n_batches, batch_size, future_p, compute_reward, recent=False) -> Transition:

@@ -83,10 +83,10 @@ def critic_fn(actor, critic, buf, iters, batch, per_iter):
     return looped if per_iter else fused
 
 
-def policy_fn(actor, critic, buf, data, iters, m, per_iter):
-    args = with_(pi_iters=iters, policy_batch_size=m)
+def policy_fn(actor, critic, buf, data, iters, m, per_iter, nu=1.0, target_kl=0.01):
+    args = with_(pi_iters=iters, policy_batch_size=m, target_kl=target_kl)
     state = optax.adam(args.policy_lr).init(eqx.filter(actor, eqx.is_array))
-    nu = jnp.float32(1.0)  # nu = 1: no KL early stop, every iteration runs
+    nu = jnp.float32(nu)  # nu = 1 (the default here): no KL early stop, every iteration runs
 
     def fused():
         return ppgi.policy_phase(actor, state, critic, data, buf, jax.random.PRNGKey(3), nu, nu, args)
@@ -169,6 +169,18 @@ def main():
     for m in (256, 1024, 4000):
         _, t = timed(policy_fn(actor, critic, buf, data, 80, m, False))
         print(f"| {m} | {t:.3f} | {1e6 * t / 80:.0f} |", flush=True)
+
+    print(
+        "\nPolicy phase (fused, 80 iterations, M 4000, nu = 0.5) against where the KL stop halts it (the steps after"
+        " it are skipped by lax.cond, not computed and discarded; target KL -1 halts it at the first step):\n"
+    )
+    print("| target KL | steps taken | s | us per step taken |")
+    print("|---|---|---|---|")
+    for target_kl in (1e9, 1e-3, -1.0):
+        fn = policy_fn(actor, critic, buf, data, 80, 4000, False, 0.5, target_kl)
+        _, t = timed(fn)
+        n = int(fn()[2]["pi_iters"])
+        print(f"| {target_kl:g} | {n} | {t:.3f} | {1e6 * t / max(n, 1):.0f} |", flush=True)
 
 
 if __name__ == "__main__":
