@@ -174,13 +174,12 @@ def main():
         "\nPolicy phase (fused, 80 iterations, M 4000, nu = 0.5) against where the KL stop halts it (the steps after"
         " it are skipped by lax.cond, not computed and discarded; target KL -1 halts it at the first step):\n"
     )
-    print("| target KL | steps taken | s | us per step taken |")
-    print("|---|---|---|---|")
+    print("| target KL | steps taken | s |")
+    print("|---|---|---|")
     for target_kl in (1e9, 1e-3, -1.0):
         fn = policy_fn(actor, critic, buf, data, 80, 4000, False, 0.5, target_kl)
         _, t = timed(fn)
-        n = int(fn()[2]["pi_iters"])
-        print(f"| {target_kl:g} | {n} | {t:.3f} | {1e6 * t / max(n, 1):.0f} |", flush=True)
+        print(f"| {target_kl:g} | {int(fn()[2]['pi_iters'])} | {t:.3f} |", flush=True)
 
 
 if __name__ == "__main__":
