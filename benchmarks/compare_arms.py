@@ -1,0 +1,129 @@
+"""Configurations that differ in one setting (arms), several seeds each, side by side: eval success against env
+steps (one panel per arm with every seed, and one of each arm's mean over its seeds) and a Markdown table of how
+soon each arm learns and how steadily it holds what it learned.
+
+    python benchmarks/compare_arms.py benchmarks/results/<name>.png \
+        --arm "nu = 0.8" benchmarks/results/fetchpush_defaults_nu08/seed{1,2,3}.csv \
+        --arm "nu = 1" benchmarks/results/fetchpush_defaults_nu1/seed{1,2,3}.csv
+
+Steadiness is read two ways. From each seed's first evaluation >= 0.9 to its end: the share of evaluations >= 0.8,
+the least, and how many fall below 0.6 (these depend on when the seed learned). Over a window common to every run
+(the last --window steps): the mean, the share >= 0.8, the least, and the spread of a seed's evaluations about its
+own mean beside the spread that the evaluation's own sampling gives (binomial, --eval-episodes episodes at the
+window's success rate): a policy that holds what it learned shows little more than the sampling spread.
+"""
+
+import argparse
+import csv
+import math
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
+
+
+def evals(path, metric):
+    with open(path, newline="") as f:
+        return [(int(r["global_step"]), float(r[metric])) for r in csv.DictReader(f) if r[metric]]
+
+
+def steadiness(runs, window, episodes):
+    """One arm's row: runs is a list of [(step, success)], one per seed."""
+    firsts, after, win, within, binom, jumps = [], [], [], [], [], []
+    for pts in runs:
+        hit = next((s for s, v in pts if v >= 0.9), None)
+        firsts.append(hit)
+        after += [v for s, v in pts if hit is not None and s >= hit]
+        last = [v for s, v in pts if s > pts[-1][0] - window]
+        win += last
+        mean = sum(last) / len(last)
+        within.append(sum((v - mean) ** 2 for v in last) / max(len(last) - 1, 1))
+        binom.append(mean * (1 - mean) / episodes)
+        jumps += [abs(b - a) for a, b in zip(last, last[1:], strict=False)]
+    first = " / ".join(f"{s // 1000}k" if s is not None else "-" for s in firsts)
+    if after:
+        held = f"{sum(v >= 0.8 for v in after) / len(after):.0%} of {len(after)}"
+        least, low = f"{min(after):.2f}", str(sum(v < 0.6 for v in after))
+    else:
+        held = least = low = "-"
+    return [
+        first,
+        held,
+        least,
+        low,
+        f"{sum(win) / len(win):.2f}",
+        f"{sum(v >= 0.8 for v in win) / len(win):.0%} of {len(win)}",
+        f"{min(win):.2f}",
+        f"{math.sqrt(sum(within) / len(within)):.3f} ({math.sqrt(sum(binom) / len(binom)):.3f})",
+        f"{sum(jumps) / max(len(jumps), 1):.3f}",
+    ]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("png")
+    p.add_argument(
+        "--arm",
+        nargs="+",
+        action="append",
+        required=True,
+        metavar=("LABEL", "CSV"),
+        help="an arm's label, then one progress.csv (or committed seed<N>.csv) per seed",
+    )
+    p.add_argument("--metric", default="eval/success_rate")
+    p.add_argument(
+        "--window", type=int, default=300_000, help="env steps at the end of each run read for the mean and spread"
+    )
+    p.add_argument("--eval-episodes", type=int, default=50, help="episodes per evaluation (for the sampling spread)")
+    p.add_argument("--title", default="")
+    a = p.parse_args(argv)
+    arms = []
+    for label, *paths in a.arm:
+        if not paths:
+            print(f"compare_arms.py: error: --arm {label!r} names no CSV", file=sys.stderr)
+            return 2
+        runs = []
+        for path in paths:
+            try:
+                runs.append(evals(path, a.metric))
+            except (OSError, KeyError, ValueError) as e:
+                print(f"compare_arms.py: error: cannot read {a.metric} from {path}: {e}", file=sys.stderr)
+                return 2
+            if not runs[-1]:
+                print(f"compare_arms.py: error: {path} has no {a.metric} yet", file=sys.stderr)
+                return 2
+        arms.append((label, paths, runs))
+    w = f"last {a.window // 1000}k steps"
+    head = ["arm", "seeds", "first >= 0.9", "evals >= 0.8 after it", "least after it", "below 0.6 after it"]
+    head += [f"mean, {w}", f">= 0.8, {w}", f"least, {w}", "spread in a seed (sampling)", "mean |change| eval to eval"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    fig, axes = plt.subplots(1, len(arms) + 1, figsize=(4.2 * (len(arms) + 1), 3.6), sharey=True)
+    for i, (label, paths, runs) in enumerate(arms):
+        print(f"| {label} | {len(runs)} | " + " | ".join(steadiness(runs, a.window, a.eval_episodes)) + " |")
+        for path, pts in zip(paths, runs, strict=True):
+            axes[i].plot([s for s, _ in pts], [v for _, v in pts], "-", lw=0.9, alpha=0.8, label=path.split("/")[-1])
+        steps = sorted(set.intersection(*(set(s for s, _ in pts) for pts in runs)))
+        mean = [sum(dict(pts)[s] for pts in runs) / len(runs) for s in steps]
+        axes[i].plot(steps, mean, "k-", lw=1.6, label="mean")
+        axes[-1].plot(steps, mean, "-", lw=1.4, label=label)
+        axes[i].set_title(f"{label} ({len(runs)} seeds)", fontsize=9)
+    axes[-1].set_title("mean over seeds", fontsize=9)
+    for ax in axes:
+        ax.axhline(0.8, color="grey", lw=0.6, ls=":")
+        ax.set_xlabel("env steps")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel(a.metric)
+    fig.suptitle(a.title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(a.png, dpi=110)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

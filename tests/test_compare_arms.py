@@ -1,0 +1,76 @@
+"""benchmarks/compare_arms.py: a steady arm and a swinging arm are told apart by every steadiness column, the
+window reads only the end of each run, and bad input is one line and exit code 2."""
+
+import os
+import sys
+
+from conftest import ROOT, run_script
+
+SCRIPT = os.path.join(ROOT, "benchmarks", "compare_arms.py")
+
+
+def write(path, values, step=10_000):
+    with open(path, "w") as f:
+        f.write("global_step,eval/success_rate\n")
+        for i, v in enumerate(values):
+            f.write(f"{(i + 1) * step},{v}\n")
+            f.write(f"{(i + 1) * step + 5},\n")  # a training row without an evaluation is skipped
+    return str(path)
+
+
+def test_steady_and_swinging_arms(tmp_path):
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import compare_arms  # noqa: PLC0415
+
+    learn = [0.0, 0.3, 0.6]
+    steady = compare_arms.evals(write(tmp_path / "a.csv", learn + [0.92] * 10), "eval/success_rate")
+    swing = compare_arms.evals(write(tmp_path / "b.csv", learn + [1.0, 0.5] * 5), "eval/success_rate")
+    late = compare_arms.evals(write(tmp_path / "c.csv", learn + [0.2] * 7 + [0.9] * 3), "eval/success_rate")
+    assert len(steady) == 13 and steady[3] == (40_000, 0.92)
+    first, held, least, low, mean, share, wleast, spread, jump = compare_arms.steadiness([steady], 50_000, 50)
+    assert (first, held, least, low, mean, share, wleast, jump) == (
+        "40k",
+        "100% of 10",
+        "0.92",
+        "0",
+        "0.92",
+        "100% of 5",
+        "0.92",
+        "0.000",
+    )
+    assert spread == f"0.000 ({(0.92 * 0.08 / 50) ** 0.5:.3f})"
+    first, held, least, low, mean, share, wleast, spread, jump = compare_arms.steadiness([swing], 50_000, 50)
+    assert (first, held, least, low, share, wleast, jump) == (
+        "40k",
+        "50% of 10",
+        "0.50",
+        "5",
+        "40% of 5",
+        "0.50",
+        "0.500",
+    )
+    assert float(spread.split()[0]) > 0.25
+    # the window is each run's last 50k steps: the late learner's mean there is (2 x 0.2 + 3 x 0.9) / 5
+    first, _, _, _, mean, _, _, _, _ = compare_arms.steadiness([late], 50_000, 50)
+    assert first == "110k" and mean == "0.62"
+    # pooled over seeds
+    _, held, *_ = compare_arms.steadiness([steady, swing], 50_000, 50)
+    assert held == "75% of 20"
+
+
+def test_bad_input_one_line(tmp_path):
+    ok = write(tmp_path / "a.csv", [0.5])
+    empty = write(tmp_path / "e.csv", [])
+    for args, message in (
+        (["--arm", "x"], "names no CSV"),
+        (["--arm", "x", str(tmp_path / "nope.csv")], "cannot read"),
+        (["--arm", "x", ok, "--metric", "eval/nope"], "cannot read"),
+        (["--arm", "x", empty], "has no eval/success_rate"),
+    ):
+        p = run_script(SCRIPT, [str(tmp_path / "o.png"), *args], tmp_path, timeout=60)
+        lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+        assert p.returncode == 2 and len(lines) == 1, p.stderr
+        assert lines[0].startswith("compare_arms.py: error: ") and message in lines[0], p.stderr
+        assert not (tmp_path / "o.png").exists()
+    p = run_script(SCRIPT, [str(tmp_path / "o.png"), "--arm", "x", ok], tmp_path, timeout=60)
+    assert p.returncode == 0 and (tmp_path / "o.png").stat().st_size > 0, p.stderr
