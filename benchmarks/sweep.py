@@ -14,6 +14,7 @@ here, Slurm on a cluster).
     python benchmarks/sweep.py fig9 fig11 fig13 fig15 tables        # Fig. 9, 11, 13, 15 and Tables 1-2
     python benchmarks/sweep.py fig12 fig13 --budget fast            # the same questions at ppgi_her.py's defaults
     python benchmarks/sweep.py fig10 --budget small                 # models for Fig. 10 (then gripper_paths.py)
+    python benchmarks/sweep.py fig5 --budget full --labels nu=0.4 nu=0.6 --seeds 1 2   # a part of one
     python benchmarks/sweep.py fig8 --budget full --cluster slurm --partition gpu --timeout-min 2880
     python benchmarks/sweep.py fig8 --budget small --collect-only   # re-collect the CSV and re-plot
     python benchmarks/sweep.py --list                               # every experiment, its runs and budgets
@@ -443,13 +444,16 @@ class Run:
         return out + ["--seed", str(self.seed)]
 
 
-def make_runs(name, budget, results_dir, seeds=None):
+def make_runs(name, budget, results_dir, seeds=None, env_ids=None, labels=None):
+    """The experiment's runs at this budget; seeds, env_ids and labels, where given, keep only those."""
     exp = EXPERIMENTS[name]
     b = exp.budgets[budget]
     runs = []
     for env_id in exp.env_ids:
+        if env_ids and env_id not in env_ids:
+            continue
         for label, (script, flags) in exp.runs.items():
-            if budget not in exp.only.get(label, (budget,)):
+            if budget not in exp.only.get(label, (budget,)) or (labels and label not in labels):
                 continue
             merged = {"--env-id": env_id, **b.flags, **flags, **exp.per_run.get(label, {}).get(budget, {})}
             key = json.dumps([script, sorted((k, str(v)) for k, v in merged.items())])
@@ -632,10 +636,10 @@ def report(job, r):
 
 
 # ---------------------------------------------------------------- collect, summarise, plot
-def collect(name, budget, results_dir, seeds=None):
+def collect(name, budget, results_dir, seeds=None, env_ids=None, labels=None):
     exp = EXPERIMENTS[name]
     rows, missing = [], 0
-    for r in make_runs(name, budget, results_dir, seeds):
+    for r in make_runs(name, budget, results_dir, seeds, env_ids, labels):
         got = progress_of(r.folder) if is_complete(r) else None
         if got is None:
             missing += 1
@@ -849,6 +853,8 @@ def parse(argv):
         "--budget", default="small", help="small (this machine), full (the thesis'; a cluster) or fast (fig12, fig13)"
     )
     p.add_argument("--seeds", type=int, nargs="+", help="only these seeds (default: the budget's)")
+    p.add_argument("--env-ids", nargs="+", help="only these tasks of the experiments (default: all)")
+    p.add_argument("--labels", nargs="+", help="only the runs with these labels, as --list prints them (default: all)")
     p.add_argument("--results-dir", default=RESULTS, help="where runs, CSVs and plots go (default: %(default)s)")
     p.add_argument("--collect-only", action="store_true", help="run nothing: collect the CSV and plot again")
     p.add_argument("--list", action="store_true", help="print the experiments, their runs and budgets")
@@ -882,6 +888,15 @@ def parse(argv):
             raise UsageError(f"--{k.replace('_', '-')} must be positive, got {v}")
     if args.seeds and any(s < 0 for s in args.seeds):
         raise UsageError("--seeds must be non-negative")
+    for flag, given, known in (
+        ("--env-ids", args.env_ids, {e for n in args.experiments for e in EXPERIMENTS[n].env_ids}),
+        ("--labels", args.labels, {label for n in args.experiments for label in EXPERIMENTS[n].runs}),
+    ):
+        for v in given or ():
+            if v not in known:
+                raise UsageError(
+                    f"{flag}: {v!r} is in none of {', '.join(args.experiments)}; one of {', '.join(sorted(known))}"
+                )
     args.results_dir = os.path.abspath(args.results_dir)
     return args
 
@@ -910,12 +925,13 @@ def main(argv=None):
         t0 = time.time()
         if not args.collect_only:
             try:
-                failed += execute(make_runs(name, args.budget, args.results_dir, args.seeds), args, args.budget)
+                runs = make_runs(name, args.budget, args.results_dir, args.seeds, args.env_ids, args.labels)
+                failed += execute(runs, args, args.budget)
             except UsageError as e:
                 print(f"sweep.py: error: {e}", file=sys.stderr)
                 sys.exit(2)
             print(f"{name} {args.budget}: runs took {time.time() - t0:.0f} s", file=sys.stderr)
-        rows = collect(name, args.budget, args.results_dir, args.seeds)
+        rows = collect(name, args.budget, args.results_dir, args.seeds, args.env_ids, args.labels)
         if rows:
             est = estimates(EXPERIMENTS[name], rows)
             summarise(name, args.budget, est, args.results_dir)

@@ -57,6 +57,8 @@ def test_sweep_bad_input_one_line(tmp_path):
         (["smoke", "--budget", "huge"], "--budget"),
         (["smoke", "--parallel", "0"], "--parallel must be positive"),
         (["smoke", "--bogus"], "unrecognized arguments"),
+        (["smoke", "--labels", "nu=0.3"], "--labels: 'nu=0.3' is in none of smoke"),
+        (["smoke", "--env-ids", "Hopper-v5"], "--env-ids: 'Hopper-v5' is in none of smoke"),
     ):
         p = run_script(SWEEP, [*args, "--results-dir", str(tmp_path / "r")], tmp_path, timeout=60)
         lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
@@ -115,4 +117,8 @@ def test_every_experiment_runs_flags_the_scripts_accept():
                 checked.add((name, budget))
     assert {(n, b) for n, e in sweep.EXPERIMENTS.items() for b in e.budgets} == checked
     fig5 = sweep.EXPERIMENTS["fig5"]
+    # --seeds, --env-ids and --labels each keep only their runs
+    part = sweep.make_runs("fig12", "fast", "/r", seeds=[2], env_ids=["FetchPush-v4"], labels=["nu=1", "nu=0.6"])
+    assert [(r.label, r.env_id, r.seed) for r in part] == [("nu=0.6", "FetchPush-v4", 2), ("nu=1", "FetchPush-v4", 2)]
+    assert len(sweep.make_runs("fig12", "fast", "/r")) == 5 * 2 * 3
     assert [r[1]["--nu"] for r in fig5.runs.values()] == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]  # Sec. 6.2.1's sweep
