@@ -110,7 +110,7 @@ def main(argv=None):
         mean = [sum(dict(pts)[s] for pts in runs) / len(runs) for s in steps]
         axes[i].plot(steps, mean, "k-", lw=1.6, label="mean")
         axes[-1].plot(steps, mean, "-", lw=1.4, label=label)
-        axes[i].set_title(f"{label} ({len(runs)} seeds)", fontsize=9)
+        axes[i].set_title(f"{label} ({len(runs)} seed{'s' * (len(runs) > 1)})", fontsize=9)
     axes[-1].set_title("mean over seeds", fontsize=9)
     for ax in axes:
         ax.axhline(0.8, color="grey", lw=0.6, ls=":")
