@@ -636,10 +636,12 @@ def report(job, r):
 
 
 # ---------------------------------------------------------------- collect, summarise, plot
-def collect(name, budget, results_dir, seeds=None, env_ids=None, labels=None):
+def collect(name, budget, results_dir, seeds=None):
+    """Every complete run of the experiment (--env-ids and --labels choose what runs, not what is collected, so a
+    budget run a part at a time still gives one CSV and plot of all it has)."""
     exp = EXPERIMENTS[name]
     rows, missing = [], 0
-    for r in make_runs(name, budget, results_dir, seeds, env_ids, labels):
+    for r in make_runs(name, budget, results_dir, seeds):
         got = progress_of(r.folder) if is_complete(r) else None
         if got is None:
             missing += 1
@@ -897,6 +899,9 @@ def parse(argv):
                 raise UsageError(
                     f"{flag}: {v!r} is in none of {', '.join(args.experiments)}; one of {', '.join(sorted(known))}"
                 )
+    for name in args.experiments if args.env_ids or args.labels else ():
+        if not make_runs(name, args.budget, args.results_dir, args.seeds, args.env_ids, args.labels):
+            raise UsageError(f"{name} has no run at --budget {args.budget} with these --env-ids and --labels")
     args.results_dir = os.path.abspath(args.results_dir)
     return args
 
@@ -931,7 +936,7 @@ def main(argv=None):
                 print(f"sweep.py: error: {e}", file=sys.stderr)
                 sys.exit(2)
             print(f"{name} {args.budget}: runs took {time.time() - t0:.0f} s", file=sys.stderr)
-        rows = collect(name, args.budget, args.results_dir, args.seeds, args.env_ids, args.labels)
+        rows = collect(name, args.budget, args.results_dir, args.seeds)
         if rows:
             est = estimates(EXPERIMENTS[name], rows)
             summarise(name, args.budget, est, args.results_dir)

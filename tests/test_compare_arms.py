@@ -53,6 +53,9 @@ def test_steady_and_swinging_arms(tmp_path):
     # the window is each run's last 50k steps: the late learner's mean there is (2 x 0.2 + 3 x 0.9) / 5
     first, _, _, _, mean, _, _, _, _ = compare_arms.steadiness([late], 50_000, 50)
     assert first == "110k" and mean == "0.62"
+    # --window-from: the evaluations from that step on (the late learner's last three)
+    _, _, _, _, mean, share, *_ = compare_arms.steadiness([late], 50_000, 50, window_from=110_000)
+    assert (mean, share) == ("0.90", "100% of 3")
     # pooled over seeds
     _, held, *_ = compare_arms.steadiness([steady, swing], 50_000, 50)
     assert held == "75% of 20"
@@ -66,6 +69,9 @@ def test_bad_input_one_line(tmp_path):
         (["--arm", "x", str(tmp_path / "nope.csv")], "cannot read"),
         (["--arm", "x", ok, "--metric", "eval/nope"], "cannot read"),
         (["--arm", "x", empty], "has no eval/success_rate"),
+        (["--arm", "x", ok, "--window", "0"], "--window must be positive"),
+        (["--arm", "x", ok, "--eval-episodes", "-1"], "--eval-episodes must be positive"),
+        (["--arm", "x", ok, "--window-from", "20000"], "x: no evaluation from step 20000 on"),
     ):
         p = run_script(SCRIPT, [str(tmp_path / "o.png"), *args], tmp_path, timeout=60)
         lines = [ln for ln in p.stderr.splitlines() if ln.strip()]

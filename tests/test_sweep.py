@@ -59,6 +59,7 @@ def test_sweep_bad_input_one_line(tmp_path):
         (["smoke", "--bogus"], "unrecognized arguments"),
         (["smoke", "--labels", "nu=0.3"], "--labels: 'nu=0.3' is in none of smoke"),
         (["smoke", "--env-ids", "Hopper-v5"], "--env-ids: 'Hopper-v5' is in none of smoke"),
+        (["smoke", "fig12", "--labels", "nu=0.6", "--budget", "small"], "smoke has no run at --budget small"),
     ):
         p = run_script(SWEEP, [*args, "--results-dir", str(tmp_path / "r")], tmp_path, timeout=60)
         lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
