@@ -954,12 +954,15 @@ def main():
         with Run(args, run_dir, saved) as run:
             train(args, run)
     except (UsageError, Stopped) as e:
-        msg, code = (f"error: {e}", 2) if isinstance(e, UsageError) else e.args
-        print(f"{SCRIPT}: {msg}", file=sys.stderr)
-        sys.exit(code)
+        failed = (f"error: {e}", 2) if isinstance(e, UsageError) else e.args
+    else:
+        failed = None
     finally:  # past the run, a signal in the exit's clean-up (env workers, JAX) ends the process at once, quietly
         for sig in SIGNALS:
             signal.signal(sig, exit_now)
+    if failed:  # printed once the handlers above are in: a second Ctrl-C while it prints cannot raise
+        print(f"{SCRIPT}: {failed[0]}", file=sys.stderr)
+        sys.exit(failed[1])
 
 
 if __name__ == "__main__":
