@@ -905,6 +905,8 @@ class Run(contextlib.ExitStack):
         """Open the logs, bar and signals; resuming, cut progress.csv back and return (tree like `like`, host state)."""
         a, s, self.total, csv_path = self.args, self.saved, total_steps, os.path.join(self.dir, "progress.csv")
         restored = (put_arrays(s["arrays"], like), s["host"]) if s else None
+        for sig in SIGNALS:  # first in, so restored last: a second signal while the logs close exits quietly
+            self.callback(signal.signal, sig, signal.signal(sig, self.on_signal))
         if s:
             os.truncate(csv_path, s["progress_bytes"])  # rows logged after the checkpoint are redone, identically
         if a.track:
@@ -921,8 +923,6 @@ class Run(contextlib.ExitStack):
         text += f", nu={a.nu}, run folder {self.dir}" + (f", resumed at step {self.step}" if s else "")
         print(*NOTICES, text, sep="\n", file=sys.stderr)  # the notices of check_args, now that the run starts
         self.bar = self.enter_context(tqdm(total=total_steps, initial=self.step, disable=not sys.stderr.isatty()))
-        for sig in SIGNALS:
-            self.callback(signal.signal, sig, signal.signal(sig, self.on_signal))
         self.start = time.time() - (s["elapsed"] if s else 0.0)
         return restored
 

@@ -1,12 +1,15 @@
 """README promises about runs, each checked where it can fail: TensorBoard purged past the checkpoint on resume,
-a second SIGINT at once, the NaN guard on observations in every script, the W&B run continued on resume, the
---num-envs default, --total-timesteps in whole rounds, and a kill at any moment of a checkpoint write.
+a second SIGINT at once, and quietly while the logs close, the NaN guard on observations in every script, the W&B
+run continued on resume, the --num-envs default, --total-timesteps in whole rounds, and a kill at any moment of a
+checkpoint write.
 
 Defects these fail on (each a one-line change to a copy): `purge_step` not passed to SummaryWriter; the second
-signal handled like the first; `"observations"` left out of check_finite's names; W&B's `id=` or `resume=`
-dropped; num_envs defaulting to the CPU count; total_timesteps not rounded; write_atomic writing in place."""
+signal handled like the first; the signal handlers put in after the logs open (given back before they close);
+`"observations"` left out of check_finite's names; W&B's `id=` or `resume=` dropped; num_envs defaulting to the
+CPU count; total_timesteps not rounded; write_atomic writing in place."""
 
 import glob
+import importlib
 import json
 import os
 import pickle
@@ -111,6 +114,19 @@ def test_a_second_sigint_while_the_stopped_run_exits_is_quiet(tmp_path):
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "Traceback" not in err and "Exception ignored" not in err, err
+
+
+@pytest.mark.parametrize("script", ["ppgi.py", "ppgi_cv.py", "ppgi_her.py"])
+def test_the_run_closes_its_logs_before_it_gives_back_the_signal_handlers(script, tmp_path, monkeypatch):
+    """Its handlers stay in while TensorBoard, the CSV and the bar close, so a Ctrl-C then cannot raise there."""
+    module = importlib.import_module(script[:-3])
+    monkeypatch.chdir(tmp_path)
+    seen, before = [], signal.getsignal(signal.SIGINT)
+    with module.Run(module.check_args(module.Args()), str(tmp_path / "run")) as run:
+        run.begin(1000, None)
+        close = run.writer.close  # the first of the logs to open, so the last to close
+        monkeypatch.setattr(run.writer, "close", lambda: (seen.append(signal.getsignal(signal.SIGINT)), close()))
+    assert seen == [run.on_signal] and signal.getsignal(signal.SIGINT) is before
 
 
 # ---------------------------------------------------------------- the NaN guard on observations
