@@ -820,7 +820,7 @@ def plot(name, budget, est, results_dir):
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
     if exp.profile:  # the fraction of runs (seeds x tasks) whose final normalised score exceeds tau
-        ax = axes[0][-1]
+        ax = axes[0][len(panels)]
         final = {label: c[1][..., -1] for label, c in est[exp.env_ids].items()}
         if final:
             taus = np.linspace(0.0, 1.0, 41)
@@ -834,6 +834,8 @@ def plot(name, budget, est, results_dir):
         ax.set_xlabel("normalised score tau")
         ax.set_ylabel("fraction of runs with score > tau")
         ax.grid(alpha=0.3)
+    for ax in axes[0][n:]:  # an odd number of panels leaves the grid's last cell empty
+        ax.axis("off")
     fig.suptitle(f"{exp.title} [{budget} budget; IQM, 95% stratified bootstrap CI over seeds]", fontsize=10)
     fig.tight_layout()
     path = os.path.join(results_dir, f"{name}_{budget}.png")
