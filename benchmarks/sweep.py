@@ -836,7 +836,7 @@ def plot(name, budget, est, results_dir):
         ax.grid(alpha=0.3)
     for ax in axes[0][n:]:  # an odd number of panels leaves the grid's last cell empty
         ax.axis("off")
-    fig.suptitle(f"{exp.title} [{budget} budget; IQM, 95% stratified bootstrap CI over seeds]", fontsize=10)
+    fig.suptitle(f"{exp.title}\n[{budget} budget; IQM, 95% stratified bootstrap CI over seeds]", fontsize=10)
     fig.tight_layout()
     path = os.path.join(results_dir, f"{name}_{budget}.png")
     fig.savefig(path, dpi=110)
