@@ -130,8 +130,9 @@ def main(argv=None):
         steps = sorted(set.intersection(*(set(s for s, _ in pts) for pts in runs)))
         mean = [sum(dict(pts)[s] for pts in runs) / len(runs) for s in steps]
         axes[i].plot(steps, mean, "k-", lw=1.6, label="mean")
-        axes[-1].plot(steps, mean, "-", lw=1.4, label=f"{label} ({len(runs)} seed{'s' * (len(runs) > 1)})")
-        axes[i].set_title(f"{label} ({len(runs)} seed{'s' * (len(runs) > 1)})", fontsize=9)
+        named = f"{label} ({len(runs)} seed{'s' * (len(runs) > 1)})"
+        axes[-1].plot(steps, mean, "-", lw=1.4, label=named)
+        axes[i].set_title(named, fontsize=9)
     axes[-1].set_title("mean over seeds", fontsize=9)
     for ax in axes:
         ax.axhline(0.8, color="grey", lw=0.6, ls=":")
