@@ -26,10 +26,12 @@ Layout under --results-dir (default benchmarks/results/):
     submitit/<budget>/                              submitit's job files
     <experiment>_<budget>.csv                       one row per run and eval point
     <experiment>_<budget>_summary.csv               per task and curve: final, best, first step over a threshold
+                                                    (and, for Tables 1-2, the number the thesis prints)
     <experiment>_<budget>.png                       IQM across seeds with a 95% stratified bootstrap band
                                                     (rliable), one panel per thesis figure; with several
                                                     tasks, one over all (normalised), and a performance
-                                                    profile where the experiment asks for it
+                                                    profile where the experiment asks for it; a table
+                                                    of the thesis' as bars, its numbers beside ours
 
 Resuming: a run whose progress.csv ends at its budget (and has model.eqx if it was asked to save one) is
 kept and skipped; any other run folder (killed, failed, another budget) is deleted and the run is rerun,
@@ -82,6 +84,7 @@ class Experiment:
     per_run: dict = field(default_factory=dict)  # label -> {budget: {flag: value}} overrides (e.g. a run's length)
     only: dict = field(default_factory=dict)  # label -> the budgets it runs at (default: all)
     profile: bool = False  # plot a performance profile of the final scores too (Agarwal et al., 2021)
+    reference: dict = field(default_factory=dict)  # (env id, label) -> the thesis' number: a table, drawn as bars
 
 
 # FetchReach: the thesis' cycle is 50 episodes and 10 cycles per epoch (25k steps per epoch, ~40 epochs to
@@ -128,16 +131,37 @@ _FAST = Budget((1, 2, 3), {"--total-timesteps": 600_000}, "ppgi_her.py's measure
 
 def _tables_runs():
     """Tables 1-2 (App. A.5), nu = 1, 100 epochs: critic lr x batch per worker x sampling (std 0.4 / 0.6 / 0.8, or
-    SE). The extracted tables list 3 marks per row in blocks of 4: read here as blocks of (lr, batch), rows of
-    std or SE; Table 2 (FetchPush) has all 36 such rows, Table 1 (FetchPickAndPlace) 24 of them."""
+    SE), 36 runs per task."""
     runs = {}
     for lr in (1e-2, 1e-3, 1e-4):
         for batch in (256, 512, 1024):
             for std in (0.4, 0.6, 0.8, "SE"):
                 flags = {"--nu": 1.0, "--critic-lr": lr, "--batch-size": 4 * batch}
                 flags |= {"--strong-exploration": None} if std == "SE" else {"--policy-std": std}
-                runs[f"lr={lr:g}, batch={batch}, " + ("SE" if std == "SE" else f"std={std}")] = ("ppgi_her.py", flags)
+                runs[_table_label(lr, batch, std)] = ("ppgi_her.py", flags)
     return runs
+
+
+def _table_label(lr, batch, std):
+    return f"lr={lr:g}, batch={batch}, " + ("SE" if std == "SE" else f"std={std}")
+
+
+def _tables_reference():
+    """The success rates Tables 1-2 print, (env id, label) -> value. The extracted tables lose their marks' columns
+    and keep 36 values in 9 blocks of 4; read as blocks of batch 256 / 512 / 1024 per worker, each with critic lr
+    0.01 / 0.001 / 0.0001, rows std 0.4 / 0.6 / 0.8 / SE. That order is Sec. 6.3.2's text: FetchPush's best, 0.23, at
+    batch 1024, lr 0.001, std 0.4, and SE "some learning" beside it (0.21); lr outermost would put 0.23 at batch 512,
+    lr 0.0001. Which statistic (final or mean over the 100 epochs) the tables give is not said."""
+    printed = {  # as they read down the page
+        "FetchPickAndPlace-v4": """0.04 0.046 0.06 0.039  0.02 0.04 0.06 0.066  0.033 0.046 0.053 0.033
+            0.026 0.033 0.033 0.02  0.04 0.11 0.08 0.046  0.026 0.066 0.006 0.026
+            0.028 0.056 0.04 0.027  0.056 0.08 0.06 0.052  0.048 0.032 0.02 0.044""",
+        "FetchPush-v4": """0.06 0.086 0.093 0.093  0.08 0.053 0.1 0.073  0.066 0.066 0.1 0.053
+            0.053 0.053 0.066 0.073  0.046 0.093 0.09 0.066  0.06 0.10 0.093 0.08
+            0.024 0.092 0.012 0.064  0.23 0.096 0.092 0.21  0.068 0.076 0.056 0.064""",
+    }
+    cells = [(lr, b, s) for b in (256, 512, 1024) for lr in (1e-2, 1e-3, 1e-4) for s in (0.4, 0.6, 0.8, "SE")]
+    return {(env, _table_label(*c)): float(v) for env, vals in printed.items() for c, v in zip(cells, vals.split())}
 
 
 _TABLES = _tables_runs()
@@ -357,6 +381,7 @@ EXPERIMENTS = {
         env_ids=_COMPLEX,
         metric="eval/success_rate",
         runs=_TABLES,
+        reference=_tables_reference(),
         panels={f"Table {i + 1}: {env}": (env, list(_TABLES)) for i, env in enumerate(_COMPLEX)},
         budgets={
             "small": Budget((1,), _PUSH_SMALL, "10 episodes x 4 cycles per epoch, 40k steps, 1 seed"),
@@ -778,6 +803,8 @@ def summarise(name, budget, est, results_dir):
                 max_drop_from_best=round(float((np.maximum.accumulate(iqm) - iqm).max()), 3),
                 per_seed_final=" ".join(f"{v:.3g}" for v in vals[:, :, -1].T.ravel()),
             )
+            if exp.reference:  # the "all tasks" row has none
+                rec["thesis"] = exp.reference.get((tasks[0], label), "") if len(tasks) == 1 else ""
             if exp.threshold is not None:
                 firsts = []
                 for row in vals[:, 0]:
@@ -801,21 +828,25 @@ def plot(name, budget, est, results_dir):
 
     exp = EXPERIMENTS[name]
     panels = [(title, (env_id,), labels) for title, (env_id, labels) in exp.panels.items()]
-    if len(exp.env_ids) > 1:
+    if len(exp.env_ids) > 1 and not exp.reference:  # a table of the thesis' compares task by task
         panels.append((f"all {len(exp.env_ids)} tasks (normalised)", exp.env_ids, list(exp.runs)))
     n = len(panels) + exp.profile
     cols = n if n <= 3 else 2
-    fig, axes = plt.subplots(-(-n // cols), cols, figsize=(max(5.2 * cols, 9.5), 3.8 * -(-n // cols)), squeeze=False)
+    height = 0.3 * max(len(labels) for _, _, labels in panels) + 1.5 if exp.reference else 3.8
+    fig, axes = plt.subplots(-(-n // cols), cols, figsize=(max(5.2 * cols, 9.5), height * -(-n // cols)), squeeze=False)
     axes = axes.reshape(1, -1)
     colours = {label: f"C{i}" for i, label in enumerate(exp.runs)}
     for ax, (title, tasks, labels) in zip(axes[0], panels):
-        for label in (label for label in labels if label in est[tasks]):
-            steps, _, seeds, iqm, lo, hi = est[tasks][label]
-            ax.plot(steps, iqm, color=colours[label], label=f"{label} ({len(seeds)} seeds)")
-            ax.fill_between(steps, lo, hi, color=colours[label], alpha=0.2, linewidth=0)
+        if exp.reference:
+            bars(ax, exp, tasks[0], labels, est[tasks])
+        else:
+            for label in (label for label in labels if label in est[tasks]):
+                steps, _, seeds, iqm, lo, hi = est[tasks][label]
+                ax.plot(steps, iqm, color=colours[label], label=f"{label} ({len(seeds)} seeds)")
+                ax.fill_between(steps, lo, hi, color=colours[label], alpha=0.2, linewidth=0)
+            ax.set_xlabel("env steps")
+            ax.set_ylabel(exp.metric if len(tasks) == 1 else "normalised score")
         ax.set_title(title, fontsize=10)
-        ax.set_xlabel("env steps")
-        ax.set_ylabel(exp.metric if len(tasks) == 1 else "normalised score")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
@@ -842,6 +873,20 @@ def plot(name, budget, est, results_dir):
     fig.savefig(path, dpi=110)
     plt.close(fig)
     print(f"wrote {path}", file=sys.stderr)
+
+
+def bars(ax, exp, env_id, labels, curves_of):
+    """A table of the thesis' as bars, a row per label: its number, our final IQM over seeds (with its 95%
+    interval) and our IQM's mean over the run. A label not run yet has the thesis' bar alone."""
+    y, got = np.arange(len(labels)), [curves_of.get(label) for label in labels]
+    final = np.array([c[3][-1] if c else 0.0 for c in got])
+    err = np.array([[c[3][-1] - c[4][-1], c[5][-1] - c[3][-1]] if c else [0.0, 0.0] for c in got]).T
+    ax.barh(y - 0.27, [exp.reference.get((env_id, label), 0.0) for label in labels], 0.27, color="0.6", label="thesis")
+    ax.barh(y, final, 0.27, xerr=err, color="C0", label="ours: final")
+    ax.barh(y + 0.27, [c[3].mean() if c else 0.0 for c in got], 0.27, color="C1", label="ours: mean over the run")
+    ax.set_yticks(y, labels, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel(exp.metric)
 
 
 # ---------------------------------------------------------------- command line

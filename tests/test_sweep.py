@@ -123,3 +123,27 @@ def test_every_experiment_runs_flags_the_scripts_accept():
     assert [(r.label, r.env_id, r.seed) for r in part] == [("nu=0.6", "FetchPush-v4", 2), ("nu=1", "FetchPush-v4", 2)]
     assert len(sweep.make_runs("fig12", "fast", "/r")) == 5 * 2 * 3
     assert [r[1]["--nu"] for r in fig5.runs.values()] == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]  # Sec. 6.2.1's sweep
+
+
+def test_tables_stand_beside_the_thesis_numbers(tmp_path):
+    """Tables 1-2 read as Sec. 6.3.2 reads them (FetchPush's 0.23 at batch 1024, lr 0.001, std 0.4; SE beside it
+    0.21), every run of `tables` has its printed number, and the summary carries it beside ours."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import sweep  # noqa: PLC0415
+
+    exp = sweep.EXPERIMENTS["tables"]
+    assert set(exp.reference) == {(env, label) for env in exp.env_ids for label in exp.runs}
+    assert exp.reference[("FetchPush-v4", "lr=0.001, batch=1024, std=0.4")] == 0.23
+    assert exp.reference[("FetchPush-v4", "lr=0.001, batch=1024, SE")] == 0.21
+    assert exp.reference[("FetchPickAndPlace-v4", "lr=0.001, batch=512, std=0.6")] == 0.11  # Table 1's best
+    assert exp.reference[("FetchPickAndPlace-v4", "lr=0.0001, batch=1024, SE")] == 0.044  # its last row
+    label = "lr=0.001, batch=1024, std=0.4"
+    rows = [
+        dict(label=label, env_id="FetchPush-v4", seed=1, global_step=step, value=v)
+        for step, v in ((2000, 0.0), (4000, 0.1))
+    ]
+    est = sweep.estimates(exp, rows)
+    [rec] = sweep.summarise("tables", "small", est, str(tmp_path))
+    assert (rec["env_id"], rec["label"], rec["final_iqm"], rec["thesis"]) == ("FetchPush-v4", label, 0.1, 0.23)
+    sweep.plot("tables", "small", est, str(tmp_path))
+    assert (tmp_path / "tables_small.png").stat().st_size > 0
