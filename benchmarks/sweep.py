@@ -29,7 +29,7 @@ Layout under --results-dir (default benchmarks/results/):
                                                     (and, for Tables 1-2, the number the thesis prints)
     <experiment>_<budget>.png                       IQM across seeds with a 95% stratified bootstrap band
                                                     (rliable), one panel per thesis figure; with several
-                                                    tasks, one over all (normalised), and a performance
+                                                    tasks, one over all (returns normalised), and a performance
                                                     profile where the experiment asks for it; a table
                                                     of the thesis' as bars, its numbers beside ours
 
@@ -767,11 +767,17 @@ def iqm_interval(scores, reps=2000, seed=0):
     return point["x"], ci["x"][0], ci["x"][1]
 
 
+def _is_rate(exp):
+    return exp.metric.endswith("success_rate")
+
+
 def estimates(exp, rows):
     """Per group of tasks (each task alone, and all of them where there are several): label -> (steps, scores,
-    seeds, iqm, lo, hi). Computed once, for the summary and the plot."""
+    seeds, iqm, lo, hi). Computed once, for the summary and the plot. Success rates share one scale, [0, 1], and
+    are aggregated as they are; returns are normalised task by task (`task_scores`)."""
     groups = [(e,) for e in exp.env_ids] + ([exp.env_ids] if len(exp.env_ids) > 1 else [])
-    ranges, out = final_ranges(rows), {}
+    ranges = {e: (0.0, 1.0) for e in exp.env_ids} if _is_rate(exp) else final_ranges(rows)
+    out = {}
     for tasks in groups:
         scores = {label: task_scores(rows, label, tasks, ranges) for label in exp.runs}
         out[tasks] = {label: (*sc, *iqm_interval(sc[1])) for label, sc in scores.items() if sc is not None}
@@ -782,7 +788,8 @@ def summarise(name, budget, est, results_dir):
     """Per task and curve: the final IQM over seeds with its 95% stratified bootstrap interval, the best IQM and
     its step, the IQM curve's mean over all eval points (an area under the curve) and over the last quarter of
     them, its largest drop from the running best, each seed's final value (task by task); with a threshold, each
-    seed's first step at it. With several tasks, a row per curve over all of them too (normalised, task "all")."""
+    seed's first step at it. With several tasks, a row per curve over all of them too (task "all"; returns
+    normalised)."""
     exp = EXPERIMENTS[name]
     out = []
     for tasks, curves_of in est.items():
@@ -829,7 +836,8 @@ def plot(name, budget, est, results_dir):
     exp = EXPERIMENTS[name]
     panels = [(title, (env_id,), labels) for title, (env_id, labels) in exp.panels.items()]
     if len(exp.env_ids) > 1 and not exp.reference:  # a table of the thesis' compares task by task
-        panels.append((f"all {len(exp.env_ids)} tasks (normalised)", exp.env_ids, list(exp.runs)))
+        scale = "" if _is_rate(exp) else " (normalised)"
+        panels.append((f"all {len(exp.env_ids)} tasks{scale}", exp.env_ids, list(exp.runs)))
     n = len(panels) + exp.profile
     cols = n if n <= 3 else 2
     height = 0.3 * max(len(labels) for _, _, labels in panels) + 1.5 if exp.reference else 3.8
@@ -845,7 +853,7 @@ def plot(name, budget, est, results_dir):
                 ax.plot(steps, iqm, color=colours[label], label=f"{label} ({len(seeds)} seeds)")
                 ax.fill_between(steps, lo, hi, color=colours[label], alpha=0.2, linewidth=0)
             ax.set_xlabel("env steps")
-            ax.set_ylabel(exp.metric if len(tasks) == 1 else "normalised score")
+            ax.set_ylabel(exp.metric if len(tasks) == 1 or _is_rate(exp) else "normalised score")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:

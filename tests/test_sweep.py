@@ -95,6 +95,25 @@ def test_task_scores_and_iqm_intervals():
     assert sweep.task_scores(rows, "spread", ("A", "missing")) is None
 
 
+def test_success_rates_of_two_tasks_are_averaged_unscaled():
+    """Success rates share the scale [0, 1]: the "all tasks" curve of a two-task Fetch figure is their IQM as they
+    are, not rescaled by the final range (which would turn finals of 0 and 0.1 into 0 and 1)."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import sweep  # noqa: PLC0415
+
+    exp = sweep.EXPERIMENTS["fig13"]
+    [label] = exp.runs
+    rows = [
+        dict(label=label, env_id=env_id, seed=seed, global_step=step, value=v)
+        for env_id, (early, final) in zip(exp.env_ids, ((0.2, 0.0), (0.3, 0.1)))
+        for seed in (1, 2)
+        for step, v in ((2000, early), (4000, final))
+    ]
+    steps, scores, *_ = sweep.estimates(exp, rows)[exp.env_ids][label]
+    np.testing.assert_allclose(scores[:, :, 0], [[0.2, 0.3]] * 2)
+    np.testing.assert_allclose(scores[:, :, 1], [[0.0, 0.1]] * 2)
+
+
 def test_every_experiment_runs_flags_the_scripts_accept():
     """Every run of every experiment and budget (what `--list` prints) parses in its script and passes the
     script's input checks: a misspelt flag or a value out of range fails here, not hours into a sweep."""
