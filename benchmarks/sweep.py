@@ -129,13 +129,17 @@ _COMPLEX = ("FetchPickAndPlace-v4", "FetchPush-v4")
 _FAST = Budget((1, 2, 3), {"--total-timesteps": 600_000}, "ppgi_her.py's measured defaults, 600k steps")
 
 
+# Tables 1-2's axes: critic lr, off-policy batch per worker, policy std or strong exploration (SE)
+_TABLE_LRS, _TABLE_BATCHES, _TABLE_STDS = (1e-2, 1e-3, 1e-4), (256, 512, 1024), (0.4, 0.6, 0.8, "SE")
+
+
 def _tables_runs():
     """Tables 1-2 (App. A.5), nu = 1, 100 epochs: critic lr x batch per worker x sampling (std 0.4 / 0.6 / 0.8, or
     SE), 36 runs per task."""
     runs = {}
-    for lr in (1e-2, 1e-3, 1e-4):
-        for batch in (256, 512, 1024):
-            for std in (0.4, 0.6, 0.8, "SE"):
+    for lr in _TABLE_LRS:
+        for batch in _TABLE_BATCHES:
+            for std in _TABLE_STDS:
                 flags = {"--nu": 1.0, "--critic-lr": lr, "--batch-size": 4 * batch}
                 flags |= {"--strong-exploration": None} if std == "SE" else {"--policy-std": std}
                 runs[_table_label(lr, batch, std)] = ("ppgi_her.py", flags)
@@ -160,7 +164,7 @@ def _tables_reference():
             0.053 0.053 0.066 0.073  0.046 0.093 0.09 0.066  0.06 0.10 0.093 0.08
             0.024 0.092 0.012 0.064  0.23 0.096 0.092 0.21  0.068 0.076 0.056 0.064""",
     }
-    cells = [(lr, b, s) for b in (256, 512, 1024) for lr in (1e-2, 1e-3, 1e-4) for s in (0.4, 0.6, 0.8, "SE")]
+    cells = [(lr, b, s) for b in _TABLE_BATCHES for lr in _TABLE_LRS for s in _TABLE_STDS]
     return {(env, _table_label(*c)): float(v) for env, vals in printed.items() for c, v in zip(cells, vals.split())}
 
 

@@ -109,7 +109,7 @@ def test_success_rates_of_two_tasks_are_averaged_unscaled():
         for seed in (1, 2)
         for step, v in ((2000, early), (4000, final))
     ]
-    steps, scores, *_ = sweep.estimates(exp, rows)[exp.env_ids][label]
+    _, scores, *_ = sweep.estimates(exp, rows)[exp.env_ids][label]
     np.testing.assert_allclose(scores[:, :, 0], [[0.2, 0.3]] * 2)
     np.testing.assert_allclose(scores[:, :, 1], [[0.0, 0.1]] * 2)
 
