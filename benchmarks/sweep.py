@@ -18,6 +18,7 @@ here, Slurm on a cluster).
     python benchmarks/sweep.py fig8 --budget full --cluster slurm --partition gpu --timeout-min 2880
     python benchmarks/sweep.py fig8 --budget small --collect-only   # re-collect the CSV and re-plot
     python benchmarks/sweep.py --list                               # every experiment, its runs and budgets
+    python benchmarks/sweep.py fig5 --budget full --list            # one experiment's commands at a budget
 
 Layout under --results-dir (default benchmarks/results/):
     runs/<budget>/<script>__<env>__<hash>__s<seed>/   one run: command.txt, log.txt and the script's runs/...
@@ -918,7 +919,9 @@ def parse(argv):
     p.add_argument("--labels", nargs="+", help="only the runs with these labels, as --list prints them (default: all)")
     p.add_argument("--results-dir", default=RESULTS, help="where runs, CSVs and plots go (default: %(default)s)")
     p.add_argument("--collect-only", action="store_true", help="run nothing: collect the CSV and plot again")
-    p.add_argument("--list", action="store_true", help="print the experiments, their runs and budgets")
+    p.add_argument(
+        "--list", action="store_true", help="print the experiments (default: all), their budgets and runs at --budget"
+    )
     p.add_argument(
         "--parallel",
         type=int,
@@ -965,12 +968,18 @@ def parse(argv):
     return args
 
 
-def list_experiments():
-    for name, exp in EXPERIMENTS.items():
+def list_experiments(names, budget, env_ids=None, labels=None):
+    """Each experiment's budgets, then its runs' commands at `budget` (one line a command, without --seed)."""
+    for name in names:
+        exp = EXPERIMENTS[name]
         print(f"{name}: {exp.title}  [{exp.metric}]")
-        for budget, b in exp.budgets.items():
-            print(f"  {budget}: seeds {list(b.seeds)}; {b.note}")
-        for r in make_runs(name, "small", RESULTS)[:: len(exp.budgets["small"].seeds)]:
+        for b_name, b in exp.budgets.items():
+            print(f"  {b_name}: seeds {list(b.seeds)}; {b.note}")
+        if budget not in exp.budgets:
+            print(f"    (no {budget} budget)")
+            continue
+        runs = make_runs(name, budget, RESULTS, env_ids=env_ids, labels=labels)
+        for r in runs[:: len(exp.budgets[budget].seeds)]:
             argv = [os.path.relpath(a, ROOT) if i == 0 else a for i, a in enumerate(r.argv()[:-2])]
             print(f"    {r.label}: python {' '.join(argv)}")
 
@@ -982,7 +991,7 @@ def main(argv=None):
         print(f"sweep.py: error: {e}", file=sys.stderr)
         sys.exit(2)
     if args.list:
-        list_experiments()
+        list_experiments(args.experiments or list(EXPERIMENTS), args.budget, args.env_ids, args.labels)
         return 0
     failed = 0
     for name in args.experiments:

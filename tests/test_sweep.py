@@ -68,6 +68,18 @@ def test_sweep_bad_input_one_line(tmp_path):
         assert not (tmp_path / "r").exists()
 
 
+def test_list_prints_the_commands_of_the_budget_asked_for(tmp_path):
+    """`--list` alone prints every experiment at the small budget; named experiments and `--budget` print
+    just those commands (a cluster user reads the full budget's before submitting it)."""
+    p = run_script(SWEEP, ["fig5", "--budget", "full", "--list", "--labels", "nu=0.2"], tmp_path, timeout=60)
+    assert p.returncode == 0, p.stderr
+    commands = [ln for ln in p.stdout.splitlines() if ln.startswith("    ")]
+    assert p.stdout.startswith("fig5: ") and "\nfig6: " not in p.stdout
+    assert len(commands) == 2 and all("--total-timesteps 1000000" in c and "--nu 0.2" in c for c in commands)
+    p = run_script(SWEEP, ["--list"], tmp_path, timeout=60)
+    assert p.returncode == 0 and "\ntables: " in p.stdout and "--total-timesteps 1000000" not in p.stdout
+
+
 def test_task_scores_and_iqm_intervals():
     """Returns of each task are scaled by the lowest and highest final return of the experiment on it; the IQM of
     4 seeds is the mean of the middle 2, and seeds that agree give an interval of width 0."""
