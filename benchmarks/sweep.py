@@ -116,8 +116,8 @@ _LOCO = {
     ),
     "full": Budget(
         (1, 2, 3, 4, 5),
-        {"--total-timesteps": 1_000_000, "--eval-every": 1},
-        "250 epochs of 4 episodes x 1000 steps (the script's default length), 5 seeds",
+        {"--total-timesteps": 1_000_000, "--eval-every": 5},  # every epoch would add half again to a run's time
+        "250 epochs of 4 episodes x 1000 steps (the script's default length), eval (10 episodes) every 5, 5 seeds",
     ),
 }
 
