@@ -978,8 +978,7 @@ def list_experiments(names, budget, env_ids=None, labels=None):
         if budget not in exp.budgets:
             print(f"    (no {budget} budget)")
             continue
-        runs = make_runs(name, budget, RESULTS, env_ids=env_ids, labels=labels)
-        for r in runs[:: len(exp.budgets[budget].seeds)]:
+        for r in make_runs(name, budget, RESULTS, exp.budgets[budget].seeds[:1], env_ids, labels):
             argv = [os.path.relpath(a, ROOT) if i == 0 else a for i, a in enumerate(r.argv()[:-2])]
             print(f"    {r.label}: python {' '.join(argv)}")
 
