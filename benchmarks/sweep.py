@@ -941,6 +941,8 @@ def parse(argv):
     for name in args.experiments:
         if name not in EXPERIMENTS:
             raise UsageError(f"unknown experiment {name!r}; one of {', '.join(EXPERIMENTS)}")
+    if not any(args.budget in e.budgets for e in EXPERIMENTS.values()):
+        raise UsageError(f"no experiment has --budget {args.budget!r}; small, full or fast")
     for name in args.experiments:
         if args.budget not in EXPERIMENTS[name].budgets:
             raise UsageError(f"{name} has no --budget {args.budget!r}; it has {', '.join(EXPERIMENTS[name].budgets)}")

@@ -55,6 +55,7 @@ def test_sweep_bad_input_one_line(tmp_path):
     for args, message in (
         (["nope"], "unknown experiment 'nope'"),
         (["smoke", "--budget", "huge"], "--budget"),
+        (["--list", "--budget", "huge"], "no experiment has --budget 'huge'"),
         (["smoke", "--parallel", "0"], "--parallel must be positive"),
         (["smoke", "--bogus"], "unrecognized arguments"),
         (["smoke", "--labels", "nu=0.3"], "--labels: 'nu=0.3' is in none of smoke"),
