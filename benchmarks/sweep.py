@@ -992,7 +992,11 @@ def main(argv=None):
         print(f"sweep.py: error: {e}", file=sys.stderr)
         sys.exit(2)
     if args.list:
-        list_experiments(args.experiments or list(EXPERIMENTS), args.budget, args.env_ids, args.labels)
+        try:
+            list_experiments(args.experiments or list(EXPERIMENTS), args.budget, args.env_ids, args.labels)
+            sys.stdout.flush()
+        except BrokenPipeError:  # `--list | head`: the reader has what it wanted
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
         return 0
     failed = 0
     for name in args.experiments:

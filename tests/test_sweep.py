@@ -4,6 +4,7 @@ run whose progress.csv was cut short, and turns bad input into one line and exit
 import csv
 import glob
 import os
+import subprocess
 import sys
 
 import numpy as np
@@ -79,6 +80,11 @@ def test_list_prints_the_commands_of_the_budget_asked_for(tmp_path):
     assert len(commands) == 2 and all("--total-timesteps 1000000" in c and "--nu 0.2" in c for c in commands)
     p = run_script(SWEEP, ["--list"], tmp_path, timeout=60)
     assert p.returncode == 0 and "\ntables: " in p.stdout and "--total-timesteps 1000000" not in p.stdout
+    # a reader that stops early (`--list | head -1`) ends the listing quietly, not in a traceback
+    head = subprocess.run(
+        f"{sys.executable} {SWEEP} --list | head -1", shell=True, capture_output=True, text=True, timeout=60
+    )
+    assert head.returncode == 0 and head.stdout.startswith("fig8: ") and head.stderr == "", head.stderr
 
 
 def test_task_scores_and_iqm_intervals():
