@@ -670,8 +670,8 @@ def collect(name, budget, results_dir, seeds=None):
     """Every complete run of the experiment (--env-ids and --labels choose what runs, not what is collected, so a
     budget run a part at a time still gives one CSV and plot of all it has)."""
     exp = EXPERIMENTS[name]
-    rows, missing = [], 0
-    for r in make_runs(name, budget, results_dir, seeds):
+    rows, missing, runs = [], 0, make_runs(name, budget, results_dir, seeds)
+    for r in runs:
         got = progress_of(r.folder) if is_complete(r) else None
         if got is None:
             missing += 1
@@ -694,7 +694,7 @@ def collect(name, budget, results_dir, seeds=None):
                     )
                 )
     if missing:
-        print(f"{name} {budget}: {missing} runs not complete, left out", file=sys.stderr)
+        print(f"{name} {budget}: {missing} of {len(runs)} runs not run or not complete, left out", file=sys.stderr)
     if not rows:
         return None
     os.makedirs(results_dir, exist_ok=True)
