@@ -863,6 +863,16 @@ def plot(name, budget, est, results_dir):
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
+        elif not exp.reference:  # a budget run a part at a time: say why the panel is empty
+            ax.text(
+                0.5,
+                0.5,
+                "no complete run on all its tasks yet",
+                ha="center",
+                va="center",
+                transform=ax.transAxes,
+                color="0.4",
+            )
     if exp.profile:  # the fraction of runs (seeds x tasks) whose final normalised score exceeds tau
         ax = axes[0][len(panels)]
         final = {label: c[1][..., -1] for label, c in est[exp.env_ids].items()}
@@ -874,6 +884,16 @@ def plot(name, budget, est, results_dir):
                 ax.plot(taus, profiles[label], color=colours[label], label=label)
                 ax.fill_between(taus, cis[label][0], cis[label][1], color=colours[label], alpha=0.2, linewidth=0)
             ax.legend(fontsize=8)
+        else:
+            ax.text(
+                0.5,
+                0.5,
+                "no complete run on all its tasks yet",
+                ha="center",
+                va="center",
+                transform=ax.transAxes,
+                color="0.4",
+            )
         ax.set_title("performance profile, final eval", fontsize=10)
         ax.set_xlabel("normalised score tau")
         ax.set_ylabel("fraction of runs with score > tau")
