@@ -849,6 +849,9 @@ def plot(name, budget, est, results_dir):
     fig, axes = plt.subplots(-(-n // cols), cols, figsize=(max(5.2 * cols, 9.5), height * -(-n // cols)), squeeze=False)
     axes = axes.reshape(1, -1)
     colours = {label: f"C{i}" for i, label in enumerate(exp.runs)}
+    empty = lambda ax: ax.text(
+        0.5, 0.5, "no complete run on all its tasks yet", ha="center", transform=ax.transAxes, color="0.4"
+    )
     for ax, (title, tasks, labels) in zip(axes[0], panels):
         if exp.reference:
             bars(ax, exp, tasks[0], labels, est[tasks])
@@ -864,15 +867,7 @@ def plot(name, budget, est, results_dir):
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
         elif not exp.reference:  # a budget run a part at a time: say why the panel is empty
-            ax.text(
-                0.5,
-                0.5,
-                "no complete run on all its tasks yet",
-                ha="center",
-                va="center",
-                transform=ax.transAxes,
-                color="0.4",
-            )
+            empty(ax)
     if exp.profile:  # the fraction of runs (seeds x tasks) whose final normalised score exceeds tau
         ax = axes[0][len(panels)]
         final = {label: c[1][..., -1] for label, c in est[exp.env_ids].items()}
@@ -885,15 +880,7 @@ def plot(name, budget, est, results_dir):
                 ax.fill_between(taus, cis[label][0], cis[label][1], color=colours[label], alpha=0.2, linewidth=0)
             ax.legend(fontsize=8)
         else:
-            ax.text(
-                0.5,
-                0.5,
-                "no complete run on all its tasks yet",
-                ha="center",
-                va="center",
-                transform=ax.transAxes,
-                color="0.4",
-            )
+            empty(ax)
         ax.set_title("performance profile, final eval", fontsize=10)
         ax.set_xlabel("normalised score tau")
         ax.set_ylabel("fraction of runs with score > tau")
