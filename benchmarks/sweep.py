@@ -38,6 +38,10 @@ Resuming: a run whose progress.csv ends at its budget (and has model.eqx if it w
 kept and skipped; any other run folder (killed, failed, another budget) is deleted and the run is rerun,
 unless its script is still alive on this machine (a killed sweep whose local job lives on: left alone).
 A failed run is reported with the last line of its log.txt and the sweep exits 1.
+
+Collecting: the CSV is the record of the runs. A run whose folder is not here (run folders are not committed,
+so a fresh clone has none) keeps the rows the CSV already holds, and a sweep of a few seeds or labels collects
+them beside all the rest.
 """
 
 import argparse
@@ -667,12 +671,26 @@ def report(job, r):
 
 # ---------------------------------------------------------------- collect, summarise, plot
 def collect(name, budget, results_dir, seeds=None):
-    """Every complete run of the experiment (--env-ids and --labels choose what runs, not what is collected, so a
-    budget run a part at a time still gives one CSV and plot of all it has)."""
+    """Every complete run of the experiment (--env-ids, --labels and --seeds choose what runs, not what is
+    collected, so a budget run a part at a time still gives one CSV and plot of all it has). A run whose folder
+    is not here (a fresh clone: run folders are not committed) keeps its rows from the CSV already written."""
     exp = EXPERIMENTS[name]
-    rows, missing, runs = [], 0, make_runs(name, budget, results_dir, seeds)
+    path = os.path.join(results_dir, f"{name}_{budget}.csv")
+    earlier = {}
+    if os.path.isfile(path):
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                row.update({k: int(row[k]) for k in ("seed", "global_step", "epoch")})
+                row.update({k: float(row[k]) for k in ("value", "wall_time")})
+                earlier.setdefault((row["label"], row["script"], row["env_id"], row["seed"]), []).append(row)
+    all_seeds = sorted(set(exp.budgets[budget].seeds) | set(seeds or ()))
+    rows, missing, kept, runs = [], 0, 0, make_runs(name, budget, results_dir, all_seeds)
     for r in runs:
         got = progress_of(r.folder) if is_complete(r) else None
+        if got is None and not os.path.isdir(r.folder) and (r.label, r.script, r.env_id, r.seed) in earlier:
+            rows += earlier[(r.label, r.script, r.env_id, r.seed)]
+            kept += 1
+            continue
         if got is None:
             missing += 1
             continue
@@ -693,12 +711,13 @@ def collect(name, budget, results_dir, seeds=None):
                         wall_time=float(p["wall_time"]),
                     )
                 )
+    if kept:
+        print(f"{name} {budget}: {kept} of {len(runs)} runs kept from {path} (run folders not here)", file=sys.stderr)
     if missing:
         print(f"{name} {budget}: {missing} of {len(runs)} runs not run or not complete, left out", file=sys.stderr)
     if not rows:
         return None
     os.makedirs(results_dir, exist_ok=True)
-    path = os.path.join(results_dir, f"{name}_{budget}.csv")
     write_csv(path, rows)
     print(f"wrote {path} ({len(rows)} rows)", file=sys.stderr)
     return rows
@@ -949,7 +968,8 @@ def parse(argv):
         if name not in EXPERIMENTS:
             raise UsageError(f"unknown experiment {name!r}; one of {', '.join(EXPERIMENTS)}")
     if not any(args.budget in e.budgets for e in EXPERIMENTS.values()):
-        raise UsageError(f"no experiment has --budget {args.budget!r}; small, full or fast")
+        known = sorted({b for e in EXPERIMENTS.values() for b in e.budgets})
+        raise UsageError(f"no experiment has --budget {args.budget!r}; one of {', '.join(known)}")
     for name in args.experiments:
         if args.budget not in EXPERIMENTS[name].budgets:
             raise UsageError(f"{name} has no --budget {args.budget!r}; it has {', '.join(EXPERIMENTS[name].budgets)}")

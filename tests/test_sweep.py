@@ -1,9 +1,11 @@
 """benchmarks/sweep.py: a toy sweep through submitit's local executor runs, is skipped when done, reruns a
-run whose progress.csv was cut short, and turns bad input into one line and exit code 2."""
+run whose progress.csv was cut short, keeps a committed CSV's runs when their folders are gone, and turns bad
+input into one line and exit code 2."""
 
 import csv
 import glob
 import os
+import shutil
 import subprocess
 import sys
 
@@ -50,6 +52,16 @@ def test_sweep_runs_skips_and_reruns(tmp_path):
     [again] = progress_files(results)
     with open(again, newline="") as f:
         assert int(list(csv.DictReader(f))[-1]["global_step"]) == 400
+
+    # a fresh clone has the CSV but no run folders: collecting again (here for one more seed) keeps its rows
+    with open(results / "smoke_small.csv") as f:
+        before = f.read()
+    shutil.rmtree(results / "runs")
+    p = run_script(SWEEP, ["smoke", "--collect-only", "--seeds", "2", "--results-dir", str(results)], tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert "1 of 2 runs kept" in p.stderr and "1 of 2 runs not run" in p.stderr
+    with open(results / "smoke_small.csv") as f:
+        assert f.read() == before
 
 
 def test_sweep_bad_input_one_line(tmp_path):
