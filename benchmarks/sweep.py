@@ -877,7 +877,7 @@ def plot(name, budget, est, results_dir):
         else:
             for label in (label for label in labels if label in est[tasks]):
                 steps, _, seeds, iqm, lo, hi = est[tasks][label]
-                ax.plot(steps, iqm, color=colours[label], label=f"{label} ({len(seeds)} seeds)")
+                ax.plot(steps, iqm, color=colours[label], label=f"{label} ({len(seeds)} seed{'s' * (len(seeds) != 1)})")
                 ax.fill_between(steps, lo, hi, color=colours[label], alpha=0.2, linewidth=0)
             ax.set_xlabel("env steps")
             ax.set_ylabel(exp.metric if len(tasks) == 1 or _is_rate(exp) else "normalised score")
