@@ -686,9 +686,9 @@ def collect(name, budget, results_dir, seeds=None):
     all_seeds = sorted(set(exp.budgets[budget].seeds) | set(seeds or ()))
     rows, missing, kept, runs = [], 0, 0, make_runs(name, budget, results_dir, all_seeds)
     for r in runs:
-        got = progress_of(r.folder) if is_complete(r) else None
-        if got is None and not os.path.isdir(r.folder) and (r.label, r.script, r.env_id, r.seed) in earlier:
-            rows += earlier[(r.label, r.script, r.env_id, r.seed)]
+        key, got = (r.label, r.script, r.env_id, r.seed), progress_of(r.folder) if is_complete(r) else None
+        if got is None and not os.path.isdir(r.folder) and key in earlier:
+            rows += earlier[key]
             kept += 1
             continue
         if got is None:
