@@ -35,8 +35,10 @@ Layout under --results-dir (default benchmarks/results/):
                                                     of the thesis' as bars, its numbers beside ours
 
 Resuming: a run whose progress.csv ends at its budget (and has model.eqx if it was asked to save one) is
-kept and skipped; any other run folder (killed, failed, another budget) is deleted and the run is rerun,
-unless its script is still alive on this machine (a killed sweep whose local job lives on: left alone).
+kept and skipped; a run stopped before its budget with a checkpoint (killed, or a machine gone; the scripts
+write one every few minutes) goes on from it with the script's --resume, bit for bit; any other run folder
+(failed before its first checkpoint, another seed) is deleted and the run is rerun, unless its script is still
+alive on this machine (a killed sweep whose local job lives on: left alone).
 A failed run is reported with the last line of its log.txt and the sweep exits 1.
 
 Collecting: the CSV is the record of the runs. A run whose folder is not here (run folders are not committed,
@@ -543,13 +545,34 @@ def is_complete(run):
     return "--save-model" not in run.flags or os.path.isfile(os.path.join(run_dir, "model.eqx"))
 
 
+def resume_argv(run):
+    """`script --resume RUN_DIR --total-timesteps N` for a run of this command stopped before its budget with a
+    checkpoint to go on from (the scripts resume bit for bit; N extends one begun with a smaller budget), or None
+    when its folder must be run again from the start."""
+    got = progress_of(run.folder)
+    if got is None:
+        return None
+    cfg, rows, run_dir = got
+    try:
+        last = int(rows[-1]["global_step"]) if rows else -1
+    except (KeyError, ValueError):
+        return None
+    total = int(run.flags["--total-timesteps"])
+    own = cfg.get("seed") == run.seed and cfg.get("script") == run.script and cfg.get("total_timesteps", 0) <= total
+    if not own or last >= total or not os.path.isfile(os.path.join(run_dir, "checkpoint.ckpt")):
+        return None
+    return [os.path.join(ROOT, run.script), "--resume", run_dir, "--total-timesteps", str(total)]
+
+
 def run_job(argv, folder):
-    """One run (what a submitit job executes): the plain script, in its own folder, output to log.txt."""
+    """One run (what a submitit job executes): the plain script, in its own folder, output to log.txt (a resumed
+    run's appended to it)."""
     os.makedirs(folder, exist_ok=True)
-    with open(os.path.join(folder, "command.txt"), "w") as f:
+    resumed = "--resume" in argv
+    with open(os.path.join(folder, "command.txt"), "a" if resumed else "w") as f:
         f.write(" ".join(["python", os.path.relpath(argv[0], ROOT), *argv[1:]]) + "\n")
     t0 = time.time()
-    with open(os.path.join(folder, "log.txt"), "w") as log:
+    with open(os.path.join(folder, "log.txt"), "a" if resumed else "w") as log:
         proc = subprocess.Popen([sys.executable, *argv], cwd=folder, stdout=log, stderr=subprocess.STDOUT)
         with open(os.path.join(folder, "pid"), "w") as f:  # a later sweep leaves a live run alone
             f.write(f"{os.uname().nodename} {proc.pid}\n")
@@ -613,7 +636,7 @@ def make_executor(args, budget):
 
 def execute(runs, args, budget):
     """Run what is not complete: locally at most --parallel jobs at a time, on Slurm as one job array."""
-    todo = []
+    todo, resume = [], {}
     for r in runs:
         if is_complete(r):
             print(f"skip (done): {r.experiment} {r.label!r} seed {r.seed}", file=sys.stderr)
@@ -621,17 +644,23 @@ def execute(runs, args, budget):
         if still_running(r.folder):
             print(f"still running, left alone: {r.folder}", file=sys.stderr)
             continue
-        if os.path.exists(r.folder):
-            print(f"rerun (incomplete): {r.folder}", file=sys.stderr)
+        if any(t.folder == r.folder for t in todo):  # the same run twice in one sweep: once
+            continue
+        argv = resume_argv(r)
+        if argv:
+            print(f"resume (incomplete, from its checkpoint): {r.folder}", file=sys.stderr)
+            resume[r.folder] = argv
+        elif os.path.exists(r.folder):
+            print(f"rerun (incomplete, no checkpoint to go on from): {r.folder}", file=sys.stderr)
             shutil.rmtree(r.folder)
-        if r not in todo and all(t.folder != r.folder for t in todo):  # the same run twice in one sweep: once
-            todo.append(r)
+        todo.append(r)
     if not todo:
         return 0
     ex = make_executor(args, budget)
     failed = 0
     if args.cluster == "slurm":  # one job array; Slurm itself keeps at most --array-parallelism running
-        jobs = ex.map_array(run_job, [slurm_argv(r, args.cpus_per_task) for r in todo], [r.folder for r in todo])
+        argvs = [resume.get(r.folder) or slurm_argv(r, args.cpus_per_task) for r in todo]  # resumed: its own envs
+        jobs = ex.map_array(run_job, argvs, [r.folder for r in todo])
         print(f"submitted {len(jobs)} runs as Slurm array {jobs[0].job_id.split('_')[0]}", file=sys.stderr)
         if args.no_wait:
             print("not waiting (--no-wait): collect later with --collect-only", file=sys.stderr)
@@ -639,22 +668,22 @@ def execute(runs, args, budget):
         for job, r in zip(jobs, todo):
             while not job.done():
                 time.sleep(30)
-            failed += report(job, r)
+            failed += report(job, r, r.folder in resume)
         return failed
     queue, running = list(todo), []  # local: a window of --parallel jobs, the next submitted as one ends
     while queue or running:
         while queue and len(running) < args.parallel:
             r = queue.pop(0)
             print(f"start: {r.experiment} {r.label!r} seed {r.seed} -> {r.folder}", file=sys.stderr)
-            running.append((ex.submit(run_job, r.argv(), r.folder), r))
+            running.append((ex.submit(run_job, resume.get(r.folder) or r.argv(), r.folder), r))
         time.sleep(2)
         for job, r in [jr for jr in running if jr[0].done()]:
             running.remove((job, r))
-            failed += report(job, r)
+            failed += report(job, r, r.folder in resume)
     return failed
 
 
-def report(job, r):
+def report(job, r, resumed=False):
     try:
         secs = job.result()
         print(f"done: {r.experiment} {r.label!r} seed {r.seed} in {secs:.0f} s", file=sys.stderr)
@@ -665,7 +694,8 @@ def report(job, r):
                 last = [ln.strip() for ln in f if ln.strip()][-1]
         except (OSError, IndexError):
             last = "no log (see the submitit folder)"
-        print(f"FAILED: {r.experiment} {r.label!r} seed {r.seed}: {last}", file=sys.stderr)
+        again = f" (it was resumed; delete {r.folder} to run it from the start)" if resumed else ""
+        print(f"FAILED: {r.experiment} {r.label!r} seed {r.seed}: {last}{again}", file=sys.stderr)
         return 1
 
 

@@ -1,6 +1,6 @@
-"""benchmarks/sweep.py: a toy sweep through submitit's local executor runs, is skipped when done, reruns a
-run whose progress.csv was cut short, keeps a committed CSV's runs when their folders are gone, and turns bad
-input into one line and exit code 2."""
+"""benchmarks/sweep.py: a toy sweep through submitit's local executor runs, is skipped when done, resumes a
+run stopped before its budget from its checkpoint, reruns one with no checkpoint, keeps a committed CSV's runs
+when their folders are gone, and turns bad input into one line and exit code 2."""
 
 import csv
 import glob
@@ -19,7 +19,7 @@ def progress_files(results):
     return glob.glob(str(results / "runs" / "small" / "*" / "runs" / "*" / "progress.csv"))
 
 
-def test_sweep_runs_skips_and_reruns(tmp_path):
+def test_sweep_runs_skips_resumes_and_reruns(tmp_path):
     results = tmp_path / "results"
     p = run_script(SWEEP, ["smoke", "--results-dir", str(results)], tmp_path, timeout=300)
     assert p.returncode == 0, p.stderr
@@ -41,14 +41,37 @@ def test_sweep_runs_skips_and_reruns(tmp_path):
     assert "skip (done)" in p.stderr and "start:" not in p.stderr
     assert progress_files(results) == [progress] and os.path.getmtime(progress) == mtime
 
-    # killed mid-run (progress.csv stops before the budget): the folder is deleted and the run done again
-    with open(progress) as f:
-        lines = f.readlines()
-    with open(progress, "w") as f:
-        f.writelines(lines[:-1])
+    # stopped half way with a checkpoint (begun here with half the budget): resumed from it, not begun again
+    folder = os.path.dirname(os.path.dirname(os.path.dirname(progress)))
+    with open(os.path.join(folder, "command.txt")) as f:
+        script, *flags = f.read().split()[1:]
+    flags[flags.index("--total-timesteps") + 1] = "200"
+    shutil.rmtree(os.path.join(folder, "runs"))
+    p = run_script(os.path.join(ROOT, script), flags, folder)
+    assert p.returncode == 0, p.stderr
+    [half] = progress_files(results)
+    with open(half, newline="") as f:
+        first = list(csv.DictReader(f))
+    assert [int(r["global_step"]) for r in first] == [200]
     p = run_script(SWEEP, ["smoke", "--results-dir", str(results)], tmp_path, timeout=300)
     assert p.returncode == 0, p.stderr
-    assert "rerun (incomplete)" in p.stderr and "start:" in p.stderr
+    assert "resume (incomplete, from its checkpoint)" in p.stderr and "rerun" not in p.stderr
+    assert progress_files(results) == [half]
+    with open(half, newline="") as f:
+        resumed = list(csv.DictReader(f))
+    assert [int(r["global_step"]) for r in resumed] == [200, 400] and resumed[0] == first[0]
+    with open(os.path.join(folder, "log.txt")) as f:
+        assert "resumed at step 200" in f.read()
+
+    # killed before any checkpoint (progress.csv short of the budget, nothing to go on from): done again
+    with open(half) as f:
+        lines = f.readlines()
+    with open(half, "w") as f:
+        f.writelines(lines[:-1])
+    os.remove(os.path.join(os.path.dirname(half), "checkpoint.ckpt"))
+    p = run_script(SWEEP, ["smoke", "--results-dir", str(results)], tmp_path, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "rerun (incomplete, no checkpoint to go on from)" in p.stderr and "start:" in p.stderr
     [again] = progress_files(results)
     with open(again, newline="") as f:
         assert int(list(csv.DictReader(f))[-1]["global_step"]) == 400
