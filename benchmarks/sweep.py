@@ -527,20 +527,29 @@ def episode_steps(env_id):
     return gym.spec(env_id).max_episode_steps
 
 
-def is_complete(run):
-    """The run's progress.csv ends at its budget (whole cycles or epochs), and model.eqx is there if asked for."""
+def run_state(run):
+    """(config, run dir, last logged step, the step its budget ends at: whole cycles or epochs) of the run in its
+    folder, or None when there is none or its progress.csv cannot be read."""
     got = progress_of(run.folder)
     if got is None:
-        return False
+        return None
     cfg, rows, run_dir = got
-    total = int(run.flags["--total-timesteps"])
     her = "episodes_per_cycle" in cfg  # a ppgi_her.py run: whole cycles of fixed-length episodes
     unit = cfg["episodes_per_cycle"] * episode_steps(cfg["env_id"]) if her else cfg["steps_per_epoch"]
     try:
         last = int(rows[-1]["global_step"]) if rows else -1
     except (KeyError, ValueError):
+        return None
+    return cfg, run_dir, last, int(run.flags["--total-timesteps"]) // unit * unit
+
+
+def is_complete(run):
+    """The run's progress.csv ends at its budget, and model.eqx is there if asked for."""
+    got = run_state(run)
+    if got is None:
         return False
-    if cfg.get("total_timesteps") != total or cfg.get("seed") != run.seed or last != total // unit * unit:
+    cfg, run_dir, last, end = got
+    if cfg.get("total_timesteps") != int(run.flags["--total-timesteps"]) or cfg.get("seed") != run.seed or last != end:
         return False
     return "--save-model" not in run.flags or os.path.isfile(os.path.join(run_dir, "model.eqx"))
 
@@ -549,17 +558,13 @@ def resume_argv(run):
     """`script --resume RUN_DIR --total-timesteps N` for a run of this command stopped before its budget with a
     checkpoint to go on from (the scripts resume bit for bit; N extends one begun with a smaller budget), or None
     when its folder must be run again from the start."""
-    got = progress_of(run.folder)
+    got = run_state(run)
     if got is None:
         return None
-    cfg, rows, run_dir = got
-    try:
-        last = int(rows[-1]["global_step"]) if rows else -1
-    except (KeyError, ValueError):
-        return None
+    cfg, run_dir, last, end = got
     total = int(run.flags["--total-timesteps"])
     own = cfg.get("seed") == run.seed and cfg.get("script") == run.script and cfg.get("total_timesteps", 0) <= total
-    if not own or last >= total or not os.path.isfile(os.path.join(run_dir, "checkpoint.ckpt")):
+    if not own or last >= end or not os.path.isfile(os.path.join(run_dir, "checkpoint.ckpt")):
         return None
     return [os.path.join(ROOT, run.script), "--resume", run_dir, "--total-timesteps", str(total)]
 
