@@ -10,6 +10,7 @@ Sections in Alg. 2's order, train() last, run plumbing below the fence. Usage: p
 """
 
 import atexit
+import concurrent.futures
 import contextlib
 import csv
 import importlib.util
@@ -314,14 +315,17 @@ class Episodes(NamedTuple):
     success_any: np.ndarray  # [E]: success at any step (what the original code counted)
 
 
-def run_episodes(envs, policy, n_episodes, T, frames=None) -> Episodes:
+def run_episodes(envs, policy, n_episodes, T, frames=None, starts=None) -> Episodes:
     """Fixed-length episodes on all envs at once, all reset together: no transition crosses a reset. `policy(obs,
-    goal)` acts for all envs at each vector step; with a `frames` list, env 0's first episode is rendered into it."""
+    goal)` acts for all envs at each vector step; with a `frames` list, env 0's first episode is rendered into it.
+    With `starts` (see episode_starts), episode k is the one that starts from starts[k]."""
     n, (obs_dim, goal_dim), space = envs.num_envs, env_dims(envs.single_observation_space), envs.single_action_space
     E = -(-n_episodes // n) * n
     shapes = [(T + 1, obs_dim), (T + 1, goal_dim), (goal_dim,), (T, *space.shape), (T,)]
     out = Episodes(*(np.zeros((E, *shape), np.float32) for shape in shapes), np.zeros(E, bool), np.zeros(E, bool))
     for i in (slice(j, j + n) for j in range(0, E, n)):
+        if starts is not None:  # the envs left over in the last batch replay the last start; their episodes are cut
+            envs.set_attr("state", (starts + starts[-1:] * n)[i])
         o, _ = envs.reset()
         out.goal[i] = o["desired_goal"]
         for t in range(T):
@@ -366,12 +370,23 @@ def make_policy(actor, norm, rng, act_space, strong_exploration=False, determini
     return policy
 
 
+def episode_starts(env, n):
+    """The states that n episodes in a row of one env start from. A Fetch reset draws the object and the goal from
+    the env's RNG alone, and a step draws nothing, so envs set to these states and reset play the same n episodes as
+    `env` would, in parallel: evaluation runs on every env process and scores as one env seeded apart."""
+    starts = []
+    for _ in range(n):
+        starts.append(env.state)  # before the reset: an env set to it makes that same reset
+        env.reset()
+    return starts
+
+
 EVAL_KEYS = ("success_rate", "success_rate_any", "episodic_return")
 
 
-def evaluate(envs, actor, norm, n_episodes, T, frames=None):
-    """Success and return of the deterministic mean action over n episodes."""
-    ep = run_episodes(envs, make_policy(actor, norm, None, None, deterministic=True), n_episodes, T, frames)
+def evaluate(envs, actor, norm, n_episodes, T, frames=None, starts=None):
+    """Success and return of the deterministic mean action over n episodes (from `starts`, if given)."""
+    ep = run_episodes(envs, make_policy(actor, norm, None, None, deterministic=True), n_episodes, T, frames, starts)
     return dict(zip(EVAL_KEYS, map(float, (ep.success.mean(), ep.success_any.mean(), ep.reward.sum(1).mean()))))
 
 
@@ -441,9 +456,10 @@ def sample_indices(buf: EpisodeBuffer, rng, n, recent=False):
     return (flat // T) % capacity, flat % T
 
 
-def her_sample(buf: EpisodeBuffer, ep, t, rng, future_p, compute_reward) -> Transition:
+def her_sample(buf: EpisodeBuffer, ep, t, rng, future_p, compute_reward=None) -> Transition:
     """Alg. 1 / Eq. 38, `future`: with probability future_p the goal becomes the achieved goal after a step
-    t' >= t of the same episode, and the reward is recomputed; otherwise the env's goal and reward are kept."""
+    t' >= t of the same episode, and the reward is recomputed; otherwise the env's goal and reward are kept.
+    Without compute_reward, only the states and goals (the same draws from rng): what the Q term of Eq. 36 uses."""
     T = buf.rewards.shape[1]
     relabel = rng.random(len(ep)) < future_p
     future = t + 1 + (rng.random(len(ep)) * (T - t)).astype(np.int64)  # ag index t'+1, t' >= t
@@ -451,19 +467,21 @@ def her_sample(buf: EpisodeBuffer, ep, t, rng, future_p, compute_reward) -> Tran
     row = lambda x, i: np.take(x.reshape(-1, *x.shape[2:]), i, axis=0)
     s, a = ep * (T + 1) + t, ep * T + t  # the flat index into the T+1-step arrays (obs, ag) and the T-step ones
     goal = np.where(relabel[:, None], row(buf.ag, ep * (T + 1) + future), row(buf.g, a))
+    if compute_reward is None:
+        return Transition(row(buf.obs, s), goal, None, None, None)
     reward = row(buf.rewards, a)
     if relabel.any():
         reward[relabel] = compute_reward(row(buf.ag, s[relabel] + 1), goal[relabel], None)
     return Transition(row(buf.obs, s), goal, row(buf.actions, a), reward.astype(np.float32), row(buf.obs, s + 1))
 
 
-def sample_batches(buf, rng, n_batches, batch_size, future_p, compute_reward, recent=False) -> Transition:
+def sample_batches(buf, rng, n_batches, batch_size, future_p, compute_reward=None, recent=False) -> Transition:
     """n_batches fresh HER minibatches, drawn in one vectorised call and shaped [n_batches, batch_size, ...]
     as one lax.scan input. eta = recent: the same newest transitions each time, relabelled afresh."""
     ep, t = sample_indices(buf, rng, batch_size if recent else n_batches * batch_size, recent)
     ep, t = (np.tile(ep, n_batches), np.tile(t, n_batches)) if recent else (ep, t)
     tr = her_sample(buf, ep, t, rng, future_p, compute_reward)
-    return Transition(*(x.reshape(n_batches, batch_size, *x.shape[1:]) for x in tr))
+    return Transition(*(x if x is None else x.reshape(n_batches, batch_size, *x.shape[1:]) for x in tr))
 
 
 # ---------------------------------------------------------------- critic Q_w (Alg. 2 lines 10-11)
@@ -675,7 +693,9 @@ def train(args: Args, run):
     # Fixed 50-step episodes, all envs reset together: no autoreset. The env processes fork before JAX starts.
     mode = gym.vector.AutoresetMode.DISABLED
     envs, _ = make_vector_env(args.env_id, args.num_envs, args.seed, mode)
-    eval_envs, _ = make_vector_env(args.env_id, 1, args.seed + 10_000, mode, args.capture_video)  # its own, in here
+    eval_envs, _ = make_vector_env(args.env_id, args.num_envs, args.seed + 10_000, mode, args.capture_video)
+    eval_env = make_env(args.env_id)()  # evaluation's episodes are this env's in a row; eval_envs play them
+    eval_env.reset(seed=args.seed + 10_000)
     compute_reward = make_env(args.env_id)().unwrapped.compute_reward  # vectorised over a batch
     (obs_dim, goal_dim), act_dim = env_dims(envs.single_observation_space), envs.single_action_space.shape[0]
     actor, critic, value = build_models(obs_dim, goal_dim, act_dim, args.policy_std, jax.random.PRNGKey(args.seed))
@@ -686,13 +706,13 @@ def train(args: Args, run):
     buf = buffer_init(args.buffer_size // T, T, obs_dim, goal_dim, act_dim)  # allocated in full: it never grows
     mib, capacity = sum(x.nbytes for x in buf[:5]) / 2**20, len(buf.rewards)
     print(f"replay buffer: {mib:.1f} MiB for {capacity} episodes ({capacity * T} transitions)", file=sys.stderr)
-    rng = np.random.default_rng(args.seed)
+    rng, worker = np.random.default_rng(args.seed), concurrent.futures.ThreadPoolExecutor(1)
     future_p = 1 - 1 / (1 + args.her_k) if args.her else 0.0  # Alg. 1: the share of relabelled transitions
     start, restored = 0, run.begin(num_cycles * E * T, (L, buf))
     if restored:
         (L, buf), host = restored
         envs.set_attr("state", host["envs"])
-        eval_envs.set_attr("state", host["eval_envs"])
+        eval_env.state = host["eval_env"]
         rng.bit_generator.state, start = host["rng"], host["cycle"]
 
     for cycle in range(start, num_cycles):
@@ -706,14 +726,17 @@ def train(args: Args, run):
         # Alg. 2 line 9: B = B u D; then App. A.4: the normaliser, from this cycle's states and HER-sampled goals
         buf = buffer_add(buf, ep.obs, ep.ag, np.repeat(ep.goal[:, None], T, 1), ep.action, ep.reward)
         newest = (buf.ptr - E + np.arange(E)) % len(buf.rewards)
-        fresh = her_sample(buf, rng.choice(newest, E * T), rng.integers(0, T, E * T), rng, future_p, compute_reward)
+        fresh = her_sample(buf, rng.choice(newest, E * T), rng.integers(0, T, E * T), rng, future_p)  # goals only
         if args.normalise:  # else the stats stay at mean 0, std 1: inputs raw but for the clips to +-200, +-5
             L = L._replace(obs_stats=L.obs_stats.update(ep.obs), goal_stats=L.goal_stats.update(fresh.goal))
         norm = (L.obs_stats.params(), L.goal_stats.params())
 
-        # Alg. 2 lines 10-11: critic_iters steps on HER minibatches from B, then the Polyak update
+        # Alg. 2 lines 10-11: critic_iters steps on HER minibatches from B, then the Polyak update. The kernel runs on
+        # a thread of its own (XLA releases the GIL) while the host draws line 20's states: M fresh ones per step
         mbs = sample_batches(buf, rng, args.critic_iters, args.batch_size, future_p, compute_reward)
-        critic, target, opt, qstats = critic_phase(L.critic, L.critic_target, L.critic_opt, L.actor, norm, mbs, args)
+        job = worker.submit(critic_phase, L.critic, L.critic_target, L.critic_opt, L.actor, norm, mbs, args)
+        q = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, recent=args.eta == "recent")
+        critic, target, opt, qstats = job.result()
         L = L._replace(critic=critic, critic_target=target, critic_opt=opt)
         clock.append(time.time())
 
@@ -722,8 +745,7 @@ def train(args: Args, run):
         # Alg. 2 lines 13-19 without the control variate: l = A_hat, b = nu
         obs, goal, action = ep.obs[:, :-1].reshape(E * T, -1), np.repeat(ep.goal, T, 0), ep.action.reshape(E * T, -1)
         data = OnPolicyBatch(obs, goal, action, adv.T.reshape(-1))
-        # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
-        q = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, compute_reward, args.eta == "recent")
+        # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta (q, above)
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
         pstats = grad_norms(L.actor, L.critic, norm, data, q.obs[0], q.goal[0], nu_j, args)  # at theta_k
         actor, opt, stats = policy_phase(L.actor, L.actor_opt, L.critic, norm, data, q.obs, q.goal, nu_j, nu_j, args)
@@ -742,7 +764,8 @@ def train(args: Args, run):
         epoch_end = (cycle + 1) % args.cycles_per_epoch == 0
         is_eval = epoch_end or cycle == num_cycles - 1
         frames = [] if is_eval and args.capture_video else None
-        ev = evaluate(eval_envs, L.actor, norm, args.n_eval_episodes, T, frames) if is_eval else {}
+        starts = episode_starts(eval_env, args.n_eval_episodes) if is_eval else None
+        ev = evaluate(eval_envs, L.actor, norm, args.n_eval_episodes, T, frames, starts) if is_eval else {}
         run.save_video(frames, global_step, eval_envs.metadata.get("render_fps", 25))
         row = dict(global_step=global_step, epoch=epoch, cycle=cycle) | {"charts/nu": nu} | losses
         row |= {"charts/episodic_return": ep.reward.sum(1).mean(), "charts/success_rate": ep.success.mean()}
@@ -753,7 +776,7 @@ def train(args: Args, run):
         row |= {f"eval/{k}": ev.get(k, "") for k in EVAL_KEYS}
         run.log(row | dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock))))
         model = (L.actor, L.critic, L.obs_stats, L.goal_stats)
-        envs_state = lambda: dict(envs=envs.get_attr("state"), eval_envs=eval_envs.get_attr("state"))
+        envs_state = lambda: dict(envs=envs.get_attr("state"), eval_env=eval_env.state)
         snapshot = lambda: ((L, filled(buf)), dict(cycle=cycle + 1, rng=rng.bit_generator.state) | envs_state(), model)
         run.end_round(global_step, epoch, epoch_end, snapshot)
 
@@ -761,6 +784,8 @@ def train(args: Args, run):
         run.save_model(model)
     envs.close()
     eval_envs.close()
+    eval_env.close()
+    worker.shutdown()
 
 
 # ---- run plumbing: nothing below this line changes what is learned ----
