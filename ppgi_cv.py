@@ -120,6 +120,10 @@ class Args:
     """full-batch V steps per epoch (thesis A.3)"""
     policy_std: float = math.exp(-0.5)
     """initial std of the Gaussian policy (the original MuJoCo code's log-std -0.5)"""
+    critic_width: int = 100
+    """hidden units per layer of the off-policy critic Q_w (the thesis 100; DDPG+HER 256, TQC 512)"""
+    critic_depth: int = 2
+    """hidden layers of Q_w (the thesis 2; DDPG+HER and TQC 3)"""
     n_eval_episodes: int = 10
     """evaluation episodes with the deterministic mean action, at the end and every eval-every epochs"""
     eval_every: int = 10
@@ -133,7 +137,7 @@ class Args:
 # Range tables (checked first), and the update round of Alg. 2
 POSITIVE = """total_timesteps steps_per_epoch buffer_size critic_iters batch_size policy_batch_size pi_iters v_iters
     n_eval_episodes nu_step_every num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
-    cv_samples""".split()
+    critic_width critic_depth cv_samples""".split()
 NON_NEGATIVE, FRACTIONS = ["eval_every", "checkpoint_every"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
 ROUND = "epoch"
 steps_per_round = lambda args: args.steps_per_epoch
@@ -213,12 +217,12 @@ class Actor(eqx.Module):
 
 
 class Critic(eqx.Module):
-    """Off-policy critic Q_w(s, a): 100x100 ReLU."""
+    """Off-policy critic Q_w(s, a): a ReLU MLP, 100x100 by default (the thesis)."""
 
     net: eqx.nn.MLP
 
-    def __init__(self, in_dim, act_dim, key):
-        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", 100, 2, activation=jax.nn.relu, key=key)
+    def __init__(self, in_dim, act_dim, key, width=100, depth=2):
+        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", width, depth, activation=jax.nn.relu, key=key)
 
     def __call__(self, x, a):
         return jax.vmap(self.net)(jnp.concatenate([x, a], -1))
@@ -236,9 +240,9 @@ class Value(eqx.Module):
         return jax.vmap(self.net)(x)
 
 
-def build_models(obs_dim, act_dim, policy_std, key):
+def build_models(obs_dim, act_dim, policy_std, key, critic_size=(100, 2)):
     ka, kc, kv = jax.random.split(key, 3)
-    return Actor(obs_dim, act_dim, policy_std, ka), Critic(obs_dim, act_dim, kc), Value(obs_dim, kv)
+    return Actor(obs_dim, act_dim, policy_std, ka), Critic(obs_dim, act_dim, kc, *critic_size), Value(obs_dim, kv)
 
 
 # ---------------------------------------------------------------- rollouts (Alg. 2 line 8) and evaluation
@@ -311,11 +315,12 @@ def evaluate(env, actor, n_episodes, frames=None):
     return dict(episodic_return=float(np.mean(returns)), episodic_length=float(np.mean(lengths)))
 
 
-def model_like(env_id):
+def model_like(env_id, config):
     """What --save-model writes: policy and critic, shaped for env_id (to load a saved model into)."""
     with make_env(env_id)() as env:
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    return build_models(obs_dim, act_dim, 1.0, jax.random.PRNGKey(0))[:2]
+    size = config.get("critic_width", 100), config.get("critic_depth", 2)  # older configs: the thesis' 100x100
+    return build_models(obs_dim, act_dim, 1.0, jax.random.PRNGKey(0), size)[:2]
 
 
 def evaluate_model(env_id, model, seed, n_episodes):
@@ -505,6 +510,10 @@ def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key
             (q, q_aux), g_q = grad(q_loss)(actor, critic, xq)
             u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
             u_q, s_q = opt.update(g_q, opt_state[1], params)
+            # a term of weight 0 leaves its Adam state as it was: nu annealed down from 1 starts PPO's Adam afresh,
+            # not from moments decayed by the zero gradients of the hold (and a bias correction long gone)
+            keep = lambda w, new, old: jax.tree.map(lambda n, o: jnp.where(w > 0, n, o), new, old)
+            s_ppo, s_q = keep(1 - nu, s_ppo, opt_state[0]), keep(b, s_q, opt_state[1])
             updates, new_opt_state = jax.tree.map(lambda u, v: (1 - nu) * u + b * v, u_ppo, u_q), (s_ppo, s_q)
             loss, aux = (1 - nu) * ppo + b * q, aux | q_aux
         stopped = stopped | ((aux["approx_kl"] > 1.5 * args.target_kl) & (nu < 1))
@@ -588,7 +597,9 @@ def train(args: Args, run):
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     rng = np.random.default_rng(args.seed)
     key, model_key = jax.random.split(jax.random.PRNGKey(args.seed))
-    actor, critic, value = build_models(obs_dim, act_dim, args.policy_std, model_key)
+    actor, critic, value = build_models(
+        obs_dim, act_dim, args.policy_std, model_key, (args.critic_width, args.critic_depth)
+    )
     init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # the kernels' Adam states
     actor_opt = init(args.policy_lr, actor) if args.mix == "sum" else (init(args.policy_lr, actor),) * 2  # a term each
     opts = actor_opt, init(args.critic_lr, critic), init(args.vf_lr, value)
@@ -967,7 +978,7 @@ def evaluate_saved(args: Args, given):
         saved = record if (record["seed"], record["n_eval_episodes"]) == (args.seed, n) else {}
     env_id = resolve_env_id(cfg["env_id"])
     try:
-        model = eqx.tree_deserialise_leaves(path, model_like(env_id))
+        model = eqx.tree_deserialise_leaves(path, model_like(env_id, cfg))
     except Exception as e:  # a truncated or foreign file
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
     result = evaluate_model(env_id, model, args.seed, n)

@@ -141,6 +141,10 @@ class Args:
     """full-batch V steps per cycle (the original HER code used 40; Appendix A.3 says 80)"""
     policy_std: float = 0.4
     """initial std of the Gaussian policy (Sec. 6.3.3 found 0.4 best; the original code started at exp(-0.9))"""
+    critic_width: int = 100
+    """hidden units per layer of the off-policy critic Q_w (the thesis 100; DDPG+HER 256, TQC 512)"""
+    critic_depth: int = 2
+    """hidden layers of Q_w (the thesis 2; DDPG+HER and TQC 3)"""
     learn_std: bool = False
     """train log sigma with the PPO term (the original HER code); off: Sec. 4.2's constant sigma"""
     normalise: bool = True
@@ -153,7 +157,8 @@ class Args:
 
 # Range tables (checked first), and the update round of Alg. 2
 POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every
-    cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step""".split()
+    cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
+    critic_width critic_depth""".split()
 NON_NEGATIVE, FRACTIONS = ["her_k", "checkpoint_every", "action_l2"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
 ROUND = "cycle"
 steps_per_round = lambda args: args.episodes_per_cycle * gym.spec(args.env_id).max_episode_steps
@@ -244,12 +249,12 @@ class Actor(eqx.Module):
 
 
 class Critic(eqx.Module):
-    """Off-policy critic Q_w(s, g, a): 100x100 ReLU."""
+    """Off-policy critic Q_w(s, g, a): a ReLU MLP, 100x100 by default (the thesis)."""
 
     net: eqx.nn.MLP
 
-    def __init__(self, in_dim, act_dim, key):
-        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", 100, 2, activation=jax.nn.relu, key=key)
+    def __init__(self, in_dim, act_dim, key, width=100, depth=2):
+        self.net = eqx.nn.MLP(in_dim + act_dim, "scalar", width, depth, activation=jax.nn.relu, key=key)
 
     def __call__(self, x, a):
         return jax.vmap(self.net)(jnp.concatenate([x, a], -1))
@@ -267,10 +272,10 @@ class Value(eqx.Module):
         return jax.vmap(self.net)(x)
 
 
-def build_models(obs_dim, goal_dim, act_dim, policy_std, key):
+def build_models(obs_dim, goal_dim, act_dim, policy_std, key, critic_size=(100, 2)):
     ka, kc, kv = jax.random.split(key, 3)
     in_dim = obs_dim + goal_dim
-    return Actor(in_dim, act_dim, policy_std, ka), Critic(in_dim, act_dim, kc), Value(in_dim, kv)
+    return Actor(in_dim, act_dim, policy_std, ka), Critic(in_dim, act_dim, kc, *critic_size), Value(in_dim, kv)
 
 
 # ---------------------------------------------------------------- normaliser (Appendix A.4)
@@ -390,11 +395,12 @@ def evaluate(envs, actor, norm, n_episodes, T, frames=None, starts=None):
     return dict(zip(EVAL_KEYS, map(float, (ep.success.mean(), ep.success_any.mean(), ep.reward.sum(1).mean()))))
 
 
-def model_like(env_id):
+def model_like(env_id, config):
     """What --save-model writes, policy, critic and normaliser, shaped for env_id: a saved model loads into it."""
     env = make_env(env_id)()
     (obs_dim, goal_dim), act_dim = env_dims(env.observation_space), env.action_space.shape[0]
-    actor, critic, _ = build_models(obs_dim, goal_dim, act_dim, 1.0, jax.random.PRNGKey(0))
+    size = config.get("critic_width", 100), config.get("critic_depth", 2)  # older configs: the thesis' 100x100
+    actor, critic, _ = build_models(obs_dim, goal_dim, act_dim, 1.0, jax.random.PRNGKey(0), size)
     return actor, critic, RunningStats.init(obs_dim), RunningStats.init(goal_dim)
 
 
@@ -603,6 +609,10 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
             (q, q_aux), g_q = grad(q_loss)(actor, critic, xq, args.action_l2)
             u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
             u_q, s_q = opt.update(g_q, opt_state[1], params)
+            # a term of weight 0 leaves its Adam state as it was: nu annealed down from 1 starts PPO's Adam afresh,
+            # not from moments decayed by the zero gradients of the hold (and a bias correction long gone)
+            keep = lambda w, new, old: jax.tree.map(lambda n, o: jnp.where(w > 0, n, o), new, old)
+            s_ppo, s_q = keep(1 - nu, s_ppo, opt_state[0]), keep(b, s_q, opt_state[1])
             updates, new_opt_state = jax.tree.map(lambda u, v: (1 - nu) * u + b * v, u_ppo, u_q), (s_ppo, s_q)
             q_only = jax.tree.map(lambda v: b * v, u_q), (opt_state[0], s_q)  # the Q term's step alone
             loss, aux = (1 - nu) * ppo + b * q, aux | q_aux
@@ -698,7 +708,8 @@ def train(args: Args, run):
     eval_env.reset(seed=args.seed + 10_000)
     compute_reward = make_env(args.env_id)().unwrapped.compute_reward  # vectorised over a batch
     (obs_dim, goal_dim), act_dim = env_dims(envs.single_observation_space), envs.single_action_space.shape[0]
-    actor, critic, value = build_models(obs_dim, goal_dim, act_dim, args.policy_std, jax.random.PRNGKey(args.seed))
+    size, key = (args.critic_width, args.critic_depth), jax.random.PRNGKey(args.seed)
+    actor, critic, value = build_models(obs_dim, goal_dim, act_dim, args.policy_std, key, size)
     init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # the kernels' Adam states
     actor_opt = init(args.policy_lr, actor) if args.mix == "sum" else (init(args.policy_lr, actor),) * 2  # a term each
     opts = actor_opt, init(args.critic_lr, critic), init(args.vf_lr, value)
@@ -1088,7 +1099,7 @@ def evaluate_saved(args: Args, given):
         saved = record if (record["seed"], record["n_eval_episodes"]) == (args.seed, n) else {}
     env_id = resolve_env_id(cfg["env_id"])
     try:
-        model = eqx.tree_deserialise_leaves(path, model_like(env_id))
+        model = eqx.tree_deserialise_leaves(path, model_like(env_id, cfg))
     except Exception as e:  # a truncated or foreign file
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
     result = evaluate_model(env_id, model, args.seed, n)
