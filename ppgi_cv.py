@@ -529,8 +529,9 @@ def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key
     (params, opt_state, _), (loss, aux, active) = lax.scan(step_or_skip, (params, opt_state, jnp.array(False)), keys)
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
-    stats |= dict(approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)
-    return eqx.combine(params, static), opt_state, stats  # approx_kl: the KL that stopped the loop
+    actor = eqx.combine(params, static)  # approx_kl: KL(pi_theta_k || pi_theta) of the policy the phase returns
+    stats |= dict(approx_kl=jnp.mean(logp_old - actor.log_prob(data.obs, data.action)), policy_loss=loss[0], pi_iters=n)
+    return actor, opt_state, stats
 
 
 @eqx.filter_jit

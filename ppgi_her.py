@@ -503,13 +503,14 @@ def critic_phase(critic, critic_target, opt_state, actor, norm, batches: Transit
         # Alg. 2 line 10 as written: the CURRENT policy mean mu_theta_k(s'), no target actor. Fetch never
         # terminates (episodes only truncate), so the target always bootstraps.
         y = mb.reward + gamma * critic_target(x_next, actor(x_next))
+        y_max = y.max()  # logged before the clip: a runaway of Q_w' shows here first
         if args.clip_target:  # a static flag: returns lie in [-1/(1-gamma), 0] for rewards in {-1, 0}
             y = jnp.clip(y, -1.0 / (1.0 - gamma), 0.0)
         # A critic fitted on the sampled action a ~ pi sees actions around mu, where Eq. 36 queries it.
         q_loss = lambda c: jnp.mean((c(x, mb.action) - lax.stop_gradient(y)) ** 2)  # Eq. 27
         loss, grads = eqx.filter_value_and_grad(q_loss)(eqx.combine(params, static))
         updates, opt_state = opt.update(grads, opt_state, params)
-        return (eqx.apply_updates(params, updates), opt_state), (loss, y.mean(), y.max())
+        return (eqx.apply_updates(params, updates), opt_state), (loss, y.mean(), y_max)
 
     (params, opt_state), (loss, y_mean, y_max) = lax.scan(step, (params, opt_state), batches)
     target = jax.tree.map(lambda t, w: polyak * t + (1 - polyak) * w, eqx.filter(critic_target, eqx.is_array), params)
@@ -637,8 +638,9 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     (params, opt_state, _), (loss, aux, active) = lax.scan(body, (params, opt_state, jnp.array(False)), (q_obs, q_goal))
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
-    stats |= dict(approx_kl=aux["approx_kl"][jnp.minimum(n, len(active) - 1)], policy_loss=loss[0], pi_iters=n)
-    return eqx.combine(params, static), opt_state, stats  # approx_kl: the KL that stopped the loop
+    actor = eqx.combine(params, static)  # approx_kl: KL(pi_theta_k || pi_theta) of the policy the phase returns
+    stats |= dict(approx_kl=jnp.mean(logp_old - actor.log_prob(x, data.action)), policy_loss=loss[0], pi_iters=n)
+    return actor, opt_state, stats
 
 
 @eqx.filter_jit

@@ -173,7 +173,7 @@ def progress(cwd):
 # make_policy, the normaliser's update skipped), the run with it would equal the run without it. --mix is
 # tests/test_mix.py's.
 FLIPPED = [  # (flag, a column the option changes in the first rows)
-    (["--no-clip-target"], "losses/q_target_max"),
+    (["--no-clip-target"], "losses/q_target_mean"),
     (["--action-l2", "0"], "losses/policy_loss"),
     (["--no-her"], "losses/q_target_mean"),
     (["--no-strong-exploration"], "losses/qf_loss"),
@@ -186,7 +186,7 @@ def test_each_option_changes_the_run(run, tmp_path):
     base_dir.mkdir()  # the defaults: every option below on
     assert run("ppgi_her.py", "--env-id", "FetchPush-v4", *TINY, cwd=base_dir).returncode == 0
     base = progress(base_dir)
-    assert all(float(r["losses/q_target_max"]) <= 0 for r in base)  # the default clips targets to [-1/(1-g), 0]
+    assert all(float(r["losses/q_target_mean"]) <= 0 for r in base)  # the default clips targets to [-1/(1-g), 0]
     for flags, column in FLIPPED:
         cwd = tmp_path / flags[0].strip("-")
         cwd.mkdir()

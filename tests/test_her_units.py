@@ -296,3 +296,29 @@ def test_sample_batches_shapes_and_eta(compute_reward):
     assert np.all(r.obs == r.obs[:1])  # the newest 4 transitions in every batch ...
     assert np.all(r.obs[:, :, 0] == 7) and sorted(r.obs[0, :, 1].tolist()) == [1, 2, 3, 4]  # (uid 7, steps 1-4)
     assert not np.all(r.goal == r.goal[:1])  # ... relabelled afresh each time
+
+
+def test_approx_kl_is_that_of_the_policy_the_phase_returns():
+    """losses/approx_kl is KL(pi_theta_k || pi_theta) of the returned policy, whether or not the KL stop came.
+    Defect it fails on: the KL logged at the last step taken, one update before the returned policy."""
+    for target_kl in (1e9, 0.01):  # no stop in 10 steps; a stop within them
+        actor, _, norm, *_, x, a, new, st = run_policy_phase(4, 10, 3e-2, 0.5, target_kl=target_kl)
+        xn = H.net_input(norm, np.asarray(x[:, :OD]), np.asarray(x[:, OD:]))
+        kl = float(jnp.mean(actor.log_prob(xn, a) - new.log_prob(xn, a)))
+        np.testing.assert_allclose(float(st["approx_kl"]), kl, rtol=1e-4, atol=1e-7)
+        assert (int(st["pi_iters"]) < 10) == (target_kl == 0.01) and kl > 0
+
+
+def test_q_target_max_is_logged_before_the_clip():
+    """losses/q_target_max shows where Q_w' runs away even while --clip-target (the default) holds the targets in
+    [-1/(1-gamma), 0]. Defect it fails on: the max taken after the clip (0 in every row of every run)."""
+    actor, critic, *_ = setup_loss(5)
+    last = critic.net.layers[-1]
+    runaway = H.eqx.tree_at(lambda c: c.net.layers[-1].bias, critic, last.bias + 10.0)  # Q_w' near +10
+    rng = np.random.default_rng(0)
+    z = lambda *shape: rng.standard_normal((3, 16, *shape)).astype(np.float32)
+    batches = H.Transition(z(OD), z(GD), z(AD), -np.ones((3, 16), np.float32), z(OD))
+    norm = (H.RunningStats.init(OD).params(), H.RunningStats.init(GD).params())
+    opt_state = H.optax.adam(1e-3).init(H.eqx.filter(critic, H.eqx.is_array))
+    *_, stats = H.critic_phase(critic, runaway, opt_state, actor, norm, batches, H.Args())
+    assert float(stats["q_target_max"]) > 5 and float(stats["q_target_mean"]) <= 0
