@@ -87,12 +87,13 @@ class Args:
     """interpolation nu in [0, 1] (0 = PPO); default per env: 0.4 FetchReach (Fig. 8a), 0.8 others (Fig. 12)"""
     nu_end: float | None = None
     """nu annealing (Sec. 6.3.5): if set, hold nu for nu-hold-epochs, then step it toward nu-end"""
-    nu_hold_epochs: int = 400
-    """annealing: epochs at the start value of nu (the thesis holds nu = 1 for 400 epochs)"""
+    nu_hold_epochs: int | None = None
+    """annealing: epochs at the start value of nu; default 40% of the run's epochs, as Sec. 6.3.5 holds nu = 1 for
+    400 of its 1000 (--thesis-settings: 400)"""
     nu_step: float = 0.2
     """annealing: size of each change of nu"""
-    nu_step_every: int = 100
-    """annealing: epochs between two changes of nu"""
+    nu_step_every: int | None = None
+    """annealing: epochs between two changes of nu; default 10% of the run's epochs (--thesis-settings: 100)"""
     eta: Literal["random", "recent"] = "random"
     """how the policy's Q-term states are drawn from B (Alg. 2 line 20): uniformly, or the newest M"""
     her: bool = True
@@ -159,7 +160,10 @@ class Args:
 POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every
     cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
     critic_width critic_depth""".split()
-NON_NEGATIVE, FRACTIONS = ["her_k", "checkpoint_every", "action_l2"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
+NON_NEGATIVE, FRACTIONS = (
+    ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs"],
+    ["nu", "nu_end", "gamma", "gae_lambda", "polyak"],
+)
 ROUND = "cycle"
 steps_per_round = lambda args: args.episodes_per_cycle * gym.spec(args.env_id).max_episode_steps
 # The defaults above are not the thesis': measured on FetchPush at nu = 0.8 on one 2-core machine (first eval >= 0.9
@@ -194,6 +198,10 @@ def resolve_args(args: Args) -> Args:
             raise UsageError(msg)
     defaults = dict(batch_size=args.batch_size or batch_size, cycles_per_epoch=args.cycles_per_epoch or cycles)
     defaults |= dict(total_timesteps=total, nu=(0.4 if reach else 0.8) if args.nu is None else args.nu)  # Fig. 8a, 12
+    epochs = total // (E * T * defaults["cycles_per_epoch"])  # Sec. 6.3.5's schedule: hold 40%, then a step every 10%
+    hold, every = (400, 100) if args.thesis_settings else (round(0.4 * epochs), max(1, round(0.1 * epochs)))
+    defaults |= dict(nu_hold_epochs=hold if args.nu_hold_epochs is None else args.nu_hold_epochs)
+    defaults |= dict(nu_step_every=every if args.nu_step_every is None else args.nu_step_every)
     return replace(args, env_id=env_id, num_envs=num_envs, **defaults)
 
 

@@ -52,6 +52,7 @@ import csv
 import functools
 import glob
 import hashlib
+import importlib
 import io
 import json
 import os
@@ -589,15 +590,17 @@ def run_job(argv, folder):
 
 def slurm_argv(run, cpus):
     """On a cluster node os.cpu_count() is the whole node's: give the scripts --num-envs for the CPUs the job
-    has (the largest divisor of the per-round episodes or steps that fits), unless the run sets it."""
+    has (the largest divisor of the per-round episodes or steps that fits), unless the run sets it. The episodes or
+    steps per round are what the script itself makes of the run's flags (its defaults, --thesis-settings or not)."""
+    import tyro  # noqa: PLC0415 - only a Slurm sweep needs the scripts' own parser
+
     argv = run.argv()
     if "--num-envs" in run.flags:
         return argv
-    per_round = (
-        int(run.flags.get("--episodes-per-cycle", 50))
-        if run.script == "ppgi_her.py"
-        else int(run.flags.get("--steps-per-epoch", 4000))
-    )
+    sys.path.insert(0, ROOT)
+    module = importlib.import_module(run.script[:-3])
+    args = tyro.cli(module.Args, args=argv[1:], default=module.cli_defaults(argv[1:]))
+    per_round = args.episodes_per_cycle if run.script == "ppgi_her.py" else args.steps_per_epoch
     return argv + ["--num-envs", str(max(d for d in range(1, cpus + 1) if per_round % d == 0))]
 
 

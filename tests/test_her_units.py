@@ -9,6 +9,7 @@ import pytest
 import ppgi_her as H
 
 T, OD, GD, AD = 5, 4, 3, 2
+T_FETCH = 50  # a Fetch episode
 
 
 @pytest.fixture(scope="module")
@@ -322,3 +323,17 @@ def test_q_target_max_is_logged_before_the_clip():
     opt_state = H.optax.adam(1e-3).init(H.eqx.filter(critic, H.eqx.is_array))
     *_, stats = H.critic_phase(critic, runaway, opt_state, actor, norm, batches, H.Args())
     assert float(stats["q_target_max"]) > 5 and float(stats["q_target_mean"]) <= 0
+
+
+def test_nu_annealing_at_the_defaults_ends_within_the_budget():
+    """--nu-end alone anneals within the run: hold for 40% of its epochs, a step every 10% (Sec. 6.3.5's shape);
+    with --thesis-settings the thesis' own 400 and 100 epochs. Defect it fails on: a fixed hold of 400 epochs,
+    which at the defaults (epochs of 10k steps, 600k steps) never ends."""
+    args = H.resolve_args(H.Args(env_id="FetchPush-v4", nu=1.0, nu_end=0.2))
+    epochs = args.total_timesteps // (args.episodes_per_cycle * T_FETCH * args.cycles_per_epoch)
+    assert (epochs, args.nu_hold_epochs, args.nu_step_every) == (60, 24, 6)
+    assert H.nu_at(args.nu_hold_epochs - 1, args) == 1.0 and H.nu_at(epochs - 1, args) == pytest.approx(0.2)
+    thesis = H.resolve_args(H.replace(H.cli_defaults(["--thesis-settings"]), env_id="FetchPush-v4", nu_end=0.0))
+    assert (thesis.nu_hold_epochs, thesis.nu_step_every) == (400, 100)
+    own = H.resolve_args(H.Args(env_id="FetchPush-v4", nu_end=0.0, nu_hold_epochs=3, nu_step_every=2))
+    assert (own.nu_hold_epochs, own.nu_step_every) == (3, 2)  # given flags win

@@ -169,8 +169,10 @@ def test_success_rates_of_two_tasks_are_averaged_unscaled():
 
 
 def test_every_experiment_runs_flags_the_scripts_accept():
-    """Every run of every experiment and budget (what `--list` prints) parses in its script and passes the
-    script's input checks: a misspelt flag or a value out of range fails here, not hours into a sweep."""
+    """Every run of every experiment and budget (what `--list` prints, and what a Slurm job of 8 CPUs is given)
+    parses in its script and passes the script's input checks: a misspelt flag or a value out of range fails here,
+    not hours into a sweep. Defect it fails on: slurm_argv taking 50-episode cycles for the `fast` budget, whose
+    2-episode cycles refuse the --num-envs 5 that 8 CPUs then get."""
     import importlib  # noqa: PLC0415
 
     import tyro  # noqa: PLC0415
@@ -181,7 +183,7 @@ def test_every_experiment_runs_flags_the_scripts_accept():
     for name, exp in sweep.EXPERIMENTS.items():
         for budget in exp.budgets:
             for r in sweep.make_runs(name, budget, "/nonexistent"):
-                argv = r.argv()[1:]
+                argv = sweep.slurm_argv(r, 8)[1:]  # r.argv() and --num-envs: the local run's flags, checked too
                 module = importlib.import_module(r.script[:-3])
                 args = tyro.cli(module.Args, args=argv, default=module.cli_defaults(argv))
                 args = module.check_args(args)
