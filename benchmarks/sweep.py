@@ -134,7 +134,7 @@ _EPOCHS_100 = {**_THESIS, "--total-timesteps": 4_000_000}
 _COMPLEX = ("FetchPickAndPlace-v4", "FetchPush-v4")
 
 # `fast`: ppgi_her.py's own defaults (2-episode cycles, one Adam per term of Eq. 36, ...; README), 600k steps
-_FAST = Budget((1, 2, 3), {"--total-timesteps": 600_000}, "ppgi_her.py's measured defaults, 600k steps")
+_FAST = Budget((1, 2, 3), {"--total-timesteps": 600_000}, "ppgi_her.py's measured defaults (batch 1024), 600k steps")
 
 
 # Tables 1-2's axes: critic lr, off-policy batch per worker, policy std or strong exploration (SE)
@@ -264,7 +264,7 @@ EXPERIMENTS = {
         budgets=_LOCO,
     ),
     "fig12": Experiment(
-        title="Fig. 12 / 11: hindsight PPGI on FetchPickAndPlace-v4 and FetchPush-v4, nu sweep (batch 1024 x 4)",
+        title="Fig. 12 / 11: hindsight PPGI on FetchPickAndPlace-v4 and FetchPush-v4, nu sweep",
         env_ids=_COMPLEX,
         metric="eval/success_rate",
         threshold=0.5,
@@ -276,7 +276,7 @@ EXPERIMENTS = {
             "nu=1": ("ppgi_her.py", {"--nu": 1.0}),  # Fig. 11's batch 1024, for reference
         },
         panels={
-            f"Fig. 12{p}: {env}, batch 4096": (env, ["nu=0.2", "nu=0.4", "nu=0.6", "nu=0.8", "nu=1"])
+            f"Fig. 12{p}: {env}": (env, ["nu=0.2", "nu=0.4", "nu=0.6", "nu=0.8", "nu=1"])
             for p, env in zip("ab", _COMPLEX)
         },
         budgets={
@@ -323,7 +323,7 @@ EXPERIMENTS = {
         },
     ),
     "fig11": Experiment(
-        title="Fig. 11: hindsight PPGI at nu = 1, std 0.4, critic lr 1e-3: batch 256 / 512 / 1024 per worker",
+        title="Fig. 11: hindsight PPGI at nu = 1, std 0.4, critic lr 1e-3, batch per worker 256 / 512 / 1024 (x 4)",
         env_ids=_COMPLEX,
         metric="eval/success_rate",
         threshold=0.5,
@@ -341,7 +341,7 @@ EXPERIMENTS = {
     # Sec. 6.3.5: nu = 1 for 400 epochs, then -0.2 every 100 epochs, nu = 0 from epoch 800 to 1000. The small
     # and fast budgets keep the shape: hold for 40% of the run, then a step every 10% of it.
     "fig13": Experiment(
-        title="Fig. 13: hindsight PPGI with nu annealed from 1 to 0 (Sec. 6.3.5), batch 1024 x 4 workers",
+        title="Fig. 13: hindsight PPGI with nu annealed from 1 to 0 (Sec. 6.3.5)",
         env_ids=_COMPLEX,
         metric="eval/success_rate",
         threshold=0.5,
@@ -356,7 +356,7 @@ EXPERIMENTS = {
             "fast": Budget(
                 (1, 2, 3),
                 {**_FAST.flags, "--nu-hold-epochs": 24, "--nu-step-every": 6},
-                "the measured defaults, 60 epochs of 10k steps: nu = 1 for 24 epochs, then -0.2 every 6",
+                "the measured defaults (batch 1024), 60 epochs of 10k steps: nu = 1 for 24 epochs, then -0.2 every 6",
             ),
             "full": Budget(
                 (1, 2, 3),
@@ -944,12 +944,18 @@ def plot(name, budget, est, results_dir):
         ax.grid(alpha=0.3)
     for ax in axes[0][n:]:  # an odd number of panels leaves the grid's last cell empty
         ax.axis("off")
-    fig.suptitle(f"{exp.title}\n[{budget} budget; IQM, 95% stratified bootstrap CI over seeds]", fontsize=10)
+    fig.suptitle(figure_title(exp, budget), fontsize=10)
     fig.tight_layout()
     path = os.path.join(results_dir, f"{name}_{budget}.png")
     fig.savefig(path, dpi=110)
     plt.close(fig)
     print(f"wrote {path}", file=sys.stderr)
+
+
+def figure_title(exp, budget):
+    """A figure's title: the experiment, and the budget's own note (its batch, steps and seeds where they matter)."""
+    note = exp.budgets[budget].note
+    return f"{exp.title}\n[{budget} budget{': ' + note if note else ''}; IQM, 95% stratified bootstrap CI over seeds]"
 
 
 def bars(ax, exp, env_id, labels, curves_of):

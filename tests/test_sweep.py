@@ -5,6 +5,7 @@ when their folders are gone, and turns bad input into one line and exit code 2."
 import csv
 import glob
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -172,7 +173,8 @@ def test_every_experiment_runs_flags_the_scripts_accept():
     """Every run of every experiment and budget (what `--list` prints, and what a Slurm job of 8 CPUs is given)
     parses in its script and passes the script's input checks: a misspelt flag or a value out of range fails here,
     not hours into a sweep. Defect it fails on: slurm_argv taking 50-episode cycles for the `fast` budget, whose
-    2-episode cycles refuse the --num-envs 5 that 8 CPUs then get."""
+    2-episode cycles refuse the --num-envs 5 that 8 CPUs then get. And what a figure's title says of the batch
+    is the batch its runs use (Fig. 12's fast budget, at batch 1024, was titled "batch 4096")."""
     import importlib  # noqa: PLC0415
 
     import tyro  # noqa: PLC0415
@@ -187,6 +189,9 @@ def test_every_experiment_runs_flags_the_scripts_accept():
                 module = importlib.import_module(r.script[:-3])
                 args = tyro.cli(module.Args, args=argv, default=module.cli_defaults(argv))
                 args = module.check_args(args)
+                text = sweep.figure_title(exp, budget) + " ".join(exp.panels)  # what its figure says of the batch
+                for n, k, workers in re.findall(r"batch (\d+)(?: x (\d+)| on each of (\d+))?", text):
+                    assert args.batch_size == int(n) * int(k or workers or 1), (name, budget, r.label, text)
                 assert args.env_id.endswith("-v4") or args.env_id.endswith("-v5"), (name, budget, r.label)
                 if r.script == "ppgi_her.py":  # the thesis' figures at its settings; `fast` at the script's defaults
                     assert args.thesis_settings == (budget != "fast"), (name, budget, r.label)
