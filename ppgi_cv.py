@@ -134,6 +134,13 @@ class Args:
     """l = A_hat - A_w: normalise A_hat over D, then subtract A_w (the thesis' code), or normalise the difference"""
 
 
+# Bad input, and what the checks tell the user once the run starts
+NOTICES = []  # what check_args would tell (an env id that runs as another): printed once the run starts
+
+
+class UsageError(Exception): ...  # bad input: one line on stderr and exit code 2, with nothing written
+
+
 # Range tables (checked first), and the update round of Alg. 2
 POSITIVE = """total_timesteps steps_per_epoch buffer_size critic_iters batch_size policy_batch_size pi_iters v_iters
     n_eval_episodes nu_step_every num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
@@ -192,9 +199,39 @@ def resolve_env_id(env_id: str) -> str:
     return module + spec.id  # the module stays: a resumed run or --eval-model imports it again
 
 
+SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU rendering costs ~25 ms a frame at 240
+
+
+class Resumable(gym.Wrapper):
+    """An env whose whole state (MjData, time-limit counter, RNG) reads and writes as `state`: resumed bit for bit."""
+
+    @property
+    def state(self):
+        u, elapsed = self.env.unwrapped, self.env.get_wrapper_attr("_elapsed_steps")
+        return dict(data=u.data, elapsed=elapsed, rng=u.np_random.bit_generator.state)
+
+    @state.setter
+    def state(self, s):
+        mujoco.mj_copyData(self.env.unwrapped.data, self.env.unwrapped.model, s["data"])
+        self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
+        self.env.unwrapped.np_random.bit_generator.state = s["rng"]
+
+
 def make_env(env_id: str, render=False):
     kw = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
     return lambda: Resumable(gym.make(env_id, **kw))  # Resumable: checkpoints hold the env's whole state
+
+
+def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
+    """num_envs envs (over one: a process each), env i seeded seed + i; the env processes ignore SIGINT/SIGTERM."""
+    fns = [make_env(env_id, render) for _ in range(num_envs)]
+    handlers = [signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS]
+    kw = dict(autoreset_mode=autoreset_mode) | ({} if num_envs == 1 else dict(context="fork"))
+    envs = (gym.vector.SyncVectorEnv if num_envs == 1 else gym.vector.AsyncVectorEnv)(fns, **kw)
+    for sig, h in zip(SIGNALS, handlers, strict=True):
+        signal.signal(sig, h)
+    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
+    return envs, envs.reset(seed=seed)[0]
 
 
 # ---------------------------------------------------------------- networks
@@ -681,46 +718,13 @@ def train(args: Args, run):
 
 # ---- run plumbing: nothing below this line changes what is learned ----
 # The same text in all three scripts. It reaches the algorithm only through Args, POSITIVE, NON_NEGATIVE, FRACTIONS,
-# ROUND, steps_per_round, cli_defaults, resolve_env_id, resolve_args, make_env, model_like, evaluate_model and train.
+# ROUND, NOTICES, UsageError, SIGNALS, steps_per_round, cli_defaults, resolve_env_id, resolve_args, make_env,
+# model_like, evaluate_model and train; nothing above uses a name defined below.
 SCRIPT, CHECKPOINT = os.path.basename(__file__), "checkpoint.ckpt"  # a renamed copy reports its own name
-SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU rendering costs ~25 ms a frame at 240
 SHOWN = ("charts/episodic_return", "charts/success_rate", "eval/episodic_return", "eval/success_rate", "charts/nu")
 
 
-NOTICES = []  # what check_args would tell (an env id that runs as another): printed once the run starts
-
-
-class UsageError(Exception): ...  # bad input: one line on stderr and exit code 2, with nothing written
-
-
 class Stopped(Exception): ...  # Stopped(message, exit code): stopped early (a signal, NaN/inf); one line on stderr
-
-
-class Resumable(gym.Wrapper):
-    """An env whose whole state (MjData, time-limit counter, RNG) reads and writes as `state`: resumed bit for bit."""
-
-    @property
-    def state(self):
-        u, elapsed = self.env.unwrapped, self.env.get_wrapper_attr("_elapsed_steps")
-        return dict(data=u.data, elapsed=elapsed, rng=u.np_random.bit_generator.state)
-
-    @state.setter
-    def state(self, s):
-        mujoco.mj_copyData(self.env.unwrapped.data, self.env.unwrapped.model, s["data"])
-        self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
-        self.env.unwrapped.np_random.bit_generator.state = s["rng"]
-
-
-def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
-    """num_envs envs (over one: a process each), env i seeded seed + i; the env processes ignore SIGINT/SIGTERM."""
-    fns = [make_env(env_id, render) for _ in range(num_envs)]
-    handlers = [signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS]
-    kw = dict(autoreset_mode=autoreset_mode) | ({} if num_envs == 1 else dict(context="fork"))
-    envs = (gym.vector.SyncVectorEnv if num_envs == 1 else gym.vector.AsyncVectorEnv)(fns, **kw)
-    for sig, h in zip(SIGNALS, handlers, strict=True):
-        signal.signal(sig, h)
-    atexit.register(envs.close)  # on every way out: multiprocessing's own exit would SIGTERM them, and wait
-    return envs, envs.reset(seed=seed)[0]
 
 
 def exit_now(signum, frame=None):

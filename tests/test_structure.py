@@ -1,6 +1,7 @@
 """The shape of the three scripts: the run plumbing below one fence line is the same text in all of them, each
 script stands alone and names itself after its file, and every file passes ruff (format and lint)."""
 
+import ast
 import os
 import re
 import shutil
@@ -30,6 +31,26 @@ def test_the_algorithm_above_the_fence_imports_no_project_file_and_ends_in_train
     above = parts(script)[0]
     assert not re.search(r"^\s*(from|import)\s+(ppgi|ppgi_cv|ppgi_her|tests|benchmarks)\b", above, re.M)
     assert re.findall(r"^def (\w+)", above, re.M)[-1] == "train"
+
+
+def top_level_names(tree):
+    """The names a module's top level binds: functions, classes and assignment targets."""
+    names = set()
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef | ast.ClassDef):
+            names.add(node.name)
+        for target in node.targets if isinstance(node, ast.Assign) else [getattr(node, "target", None)]:
+            names |= {n.id for n in ast.walk(target) if isinstance(n, ast.Name)} if target else set()
+    return names
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_the_algorithm_above_the_fence_uses_no_name_defined_below_it(script):
+    """A reader who stops at the fence has read every name the algorithm uses (it once needed UsageError, NOTICES,
+    Resumable, VIDEO_SIZE and make_vector_env from the plumbing)."""
+    above, below = map(ast.parse, parts(script))
+    used = {n.id for n in ast.walk(above) if isinstance(n, ast.Name)}
+    assert not used & top_level_names(below), sorted(used & top_level_names(below))
 
 
 def test_a_renamed_copy_reports_its_own_name(tmp_path):
