@@ -23,7 +23,7 @@ import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Literal, NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import equinox as eqx
 import gymnasium as gym
@@ -38,6 +38,10 @@ from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
 
+def unset(metavar, default):  # --help for a None default: what the run makes of it, not "None"
+    return tyro.conf.arg(metavar=metavar, help_behavior_hint=f"(default: {default})")
+
+
 @dataclass(frozen=True)  # hashable: the jitted kernels take it as a static argument
 class Args:
     exp_name: str = "ppgi"
@@ -48,13 +52,13 @@ class Args:
     """a flat-observation MuJoCo task: HalfCheetah, Ant, Hopper, Walker2d, Reacher, Inverted(Double)Pendulum, as -v5"""
     total_timesteps: int = 1_000_000
     """total environment steps of training (whole epochs: rounded down to a multiple of steps-per-epoch)"""
-    num_envs: int | None = None
-    """env processes stepped in parallel; default: the largest divisor of steps-per-epoch <= CPU count"""
+    num_envs: Annotated[int | None, unset("INT", "per CPU count")] = None
+    """env processes stepped in parallel: the largest divisor of steps-per-epoch <= the CPU count"""
     save_model: bool = False
     """save policy and critic to the run folder (`model.eqx`) at the end"""
-    eval_model: str | None = None
+    eval_model: Annotated[str | None, unset("PATH", "none")] = None
     """path of a saved `model.eqx`: evaluate it (deterministic mean action) and exit without training"""
-    resume: str | None = None
+    resume: Annotated[str | None, unset("RUN_DIR", "none")] = None
     """folder of an interrupted run: continue it from its checkpoint, with that folder's config.json"""
     checkpoint_every: int = 25
     """epochs between checkpoints (about a minute of training); each replaces the last; 0: only when stopped"""
@@ -66,13 +70,13 @@ class Args:
     """log to Weights & Biases (`pip install wandb`), CleanRL-style: the TensorBoard scalars are synced"""
     wandb_project_name: str = "ppgi"
     """the W&B project"""
-    wandb_entity: str | None = None
-    """the W&B team or user; default: yours"""
+    wandb_entity: Annotated[str | None, unset("STR", "yours")] = None
+    """the W&B team or user"""
 
     # Algorithm 2
     nu: float = 0.2
     """interpolation nu in [0, 1] (0 = PPO; Sec. 6.2.1 found 0.2 best)"""
-    nu_end: float | None = None
+    nu_end: Annotated[float | None, unset("FLOAT", "none: nu stays")] = None
     """nu annealing (Sec. 6.3.5): if set, hold nu for nu-hold-epochs, then step it toward nu-end"""
     nu_hold_epochs: int = 100
     """annealing: epochs at the start value of nu"""
@@ -101,8 +105,8 @@ class Args:
     polyak: float = 0.999
     """target network w' <- rho w' + (1 - rho) w, after every critic step (DDPG-style; Alg. 2 line 11)"""
     mix: Literal["sum", "update"] = "sum"
-    """Eq. 36's two terms: `sum`, one loss and one Adam (the thesis); `update`, each term its own Adam and the
-    step (1 - nu) Adam(grad PPO) + b Adam(grad Q), so that nu is each term's share of the step (not in the thesis)"""
+    # `update` (not in the thesis): the step (1 - nu) Adam(grad PPO) + b Adam(grad Q), nu each term's share of it
+    """Eq. 36's two terms: `sum`, one loss and one Adam (the thesis); `update`, an Adam each, their steps mixed"""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy"""
     pi_iters: int = 80

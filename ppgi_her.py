@@ -26,7 +26,7 @@ import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Literal, NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import equinox as eqx
 import gymnasium as gym
@@ -45,6 +45,10 @@ with contextlib.redirect_stderr(io.StringIO()):  # its import prints a notice ab
 gym.register_envs(gymnasium_robotics)
 
 
+def unset(metavar, default):  # --help for a None default: what the run makes of it, not "None"
+    return tyro.conf.arg(metavar=metavar, help_behavior_hint=f"(default: {default})")
+
+
 @dataclass(frozen=True)  # hashable: the jitted kernels take it as a static argument
 class Args:
     exp_name: str = "ppgi_her"
@@ -53,15 +57,15 @@ class Args:
     """seed of the experiment (envs, sampling and network initialisation)"""
     env_id: str = "FetchPush-v4"
     """a gymnasium-robotics goal task: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide (-v2/-v3 run as -v4)"""
-    total_timesteps: int | None = None
+    total_timesteps: Annotated[int | None, unset("INT", "per task")] = None
     """total env steps, rounded down to whole cycles; default 600k, FetchReach 20k (--thesis-settings: 2M)"""
-    num_envs: int | None = None
-    """env processes stepped in parallel; default: the largest divisor of episodes-per-cycle <= CPU count"""
+    num_envs: Annotated[int | None, unset("INT", "per CPU count")] = None
+    """env processes stepped in parallel: the largest divisor of episodes-per-cycle <= the CPU count"""
     save_model: bool = False
     """save policy, critic and normaliser to the run folder (`model.eqx`) at the end"""
-    eval_model: str | None = None
+    eval_model: Annotated[str | None, unset("PATH", "none")] = None
     """path of a saved `model.eqx`: evaluate it (deterministic mean action) and exit without training"""
-    resume: str | None = None
+    resume: Annotated[str | None, unset("RUN_DIR", "none")] = None
     """folder of an interrupted run: continue it from its checkpoint, with that folder's config.json"""
     checkpoint_every: int = 1
     """epochs between checkpoints (about a minute of FetchPush); each replaces the last; 0: only when stopped"""
@@ -73,27 +77,25 @@ class Args:
     """log to Weights & Biases (`pip install wandb`), CleanRL-style: the TensorBoard scalars are synced"""
     wandb_project_name: str = "ppgi"
     """the W&B project"""
-    wandb_entity: str | None = None
-    """the W&B team or user; default: yours"""
+    wandb_entity: Annotated[str | None, unset("STR", "yours")] = None
+    """the W&B team or user"""
 
+    # Sec. 5.3, 6.3, App. A.3 and its code: also no target clip, action penalty or strong exploration, 10-episode
+    # evaluations every 16 (FetchReach 10) cycles. Without it the defaults are those measured on FetchPush (README).
     thesis_settings: bool = False
-    """the settings of the thesis' experiments (Sec. 5.3, 6.3, App. A.3 and its code) as the defaults: 50-episode
-    cycles, batch 4096 (FetchReach 1024), Eq. 36 as one loss, a trained sigma, no target clip, action penalty or strong
-    exploration, 10-episode evaluations every 16 (10) cycles, 2M steps; flags given beside it still win. Without it the
-    defaults are those measured to learn FetchPush at nu = 0.8 (README)"""
+    """the thesis' settings as the defaults (50-episode cycles, batch 4096, --mix sum, a trained sigma, 2M steps)"""
 
     # Algorithm 2 / Sec. 5.3
-    nu: float | None = None
+    nu: Annotated[float | None, unset("FLOAT", "per task")] = None
     """interpolation nu in [0, 1] (0 = PPO); default per env: 0.4 FetchReach (Fig. 8a), 0.8 others (Fig. 12)"""
-    nu_end: float | None = None
+    nu_end: Annotated[float | None, unset("FLOAT", "none: nu stays")] = None
     """nu annealing (Sec. 6.3.5): if set, hold nu for nu-hold-epochs, then step it toward nu-end"""
-    nu_hold_epochs: int | None = None
-    """annealing: epochs at the start value of nu; default 40% of the run's epochs, as Sec. 6.3.5 holds nu = 1 for
-    400 of its 1000 (--thesis-settings: 400)"""
+    nu_hold_epochs: Annotated[int | None, unset("INT", "per budget")] = None
+    """annealing: epochs at the start nu; 40% of the run's (Sec. 6.3.5: 400 of 1000; --thesis-settings: 400)"""
     nu_step: float = 0.2
     """annealing: size of each change of nu"""
-    nu_step_every: int | None = None
-    """annealing: epochs between two changes of nu; default 10% of the run's epochs (--thesis-settings: 100)"""
+    nu_step_every: Annotated[int | None, unset("INT", "per budget")] = None
+    """annealing: epochs between two changes of nu; 10% of the run's (--thesis-settings: 100)"""
     eta: Literal["random", "recent"] = "random"
     """how the policy's Q-term states are drawn from B (Alg. 2 line 20): uniformly, or the newest M"""
     her: bool = True
@@ -106,13 +108,13 @@ class Args:
     """GAE lambda (thesis A.3; the original HER code used 0.97)"""
     episodes_per_cycle: int = 2
     """episodes E collected per cycle: 40 critic and policy steps per 100 env steps (measured; Sec. 5.3: 50)"""
-    cycles_per_epoch: int | None = None
+    cycles_per_epoch: Annotated[int | None, unset("INT", "per task")] = None
     """cycles per epoch (evaluation every epoch); default 10k steps, FetchReach 2k (thesis: 16 cycles, FetchReach 10)"""
     buffer_size: int = 1_000_000
     """replay buffer capacity in transitions (the thesis' 4 workers held 4 x 1e6)"""
     critic_iters: int = 40
     """critic minibatch steps per cycle (Sec. 5.3; Appendix A.3 says 80, the original code used 40)"""
-    batch_size: int | None = None
+    batch_size: Annotated[int | None, unset("INT", "per task")] = None
     """batch N (critic) = M (Q term); default 1024 (thesis: 4096, FetchReach 1024: 4 MPI workers x 1024 / 256)"""
     critic_lr: float = 1e-3
     """Adam learning rate of the off-policy critic Q_w"""
@@ -123,8 +125,8 @@ class Args:
     action_l2: float = 1.0
     """C * mean(mu^2) over the Q-term states, in the Q term's loss: DDPG+HER's action penalty (not in the thesis: 0)"""
     mix: Literal["sum", "update"] = "update"
-    """Eq. 36's two terms: `sum`, one loss and one Adam (the thesis); `update`, each term its own Adam and the
-    step (1 - nu) Adam(grad PPO) + nu Adam(grad Q), so that nu is each term's share of the step (not in the thesis)"""
+    # `update` (not in the thesis): the step (1 - nu) Adam(grad PPO) + nu Adam(grad Q), nu each term's share of it
+    """Eq. 36's two terms: `sum`, one loss and one Adam (the thesis); `update`, an Adam each, their steps mixed"""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy"""
     pi_iters: int = 40
@@ -134,8 +136,8 @@ class Args:
     target_kl: float = 0.01
     """early-stop the policy steps once approx. KL > target-kl (the original HER code's rule; only if nu < 1)"""
     kl_stop: Literal["both", "ppo"] = "both"
-    """what the KL stop halts: `both` terms (the original HER code), or the `ppo` term only, the Q term taking
-    every one of the pi_iters steps (Alg. 2 line 21 has no KL stop; not in the thesis)"""
+    # `ppo` (not in the thesis; Alg. 2 line 21 has no KL stop): the Q term takes every one of the pi_iters steps
+    """what the KL stop halts: `both` terms of Eq. 36 (the original HER code), or the `ppo` term only"""
     vf_lr: float = 1e-3
     """Adam learning rate of the on-policy critic V_u"""
     v_iters: int = 40
