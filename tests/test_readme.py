@@ -62,6 +62,7 @@ def test_each_readme_command_parses(readme, script, argv):
 def test_help_exits_0(tmp_path, script):
     p = run_script(script, ["--help"], tmp_path, timeout=120)
     assert p.returncode == 0 and "--nu" in p.stdout and "--mix" in p.stdout, p.stderr
+    assert "{None}" not in p.stdout and "(default: None)" not in p.stdout  # a None default says what it becomes
 
 
 @pytest.mark.parametrize("readme", READMES)
@@ -71,3 +72,50 @@ def test_every_image_a_readme_shows_exists(readme):
     assert images
     missing = [im for im in images if not os.path.isfile(os.path.join(os.path.dirname(path), im))]
     assert not missing, missing
+
+
+def test_the_readme_states_ppgi_her_defaults_as_the_script_resolves_them():
+    """The defaults README.md states for ppgi_her.py (cycle, batch, nu, evaluation size and interval, budget; with
+    --thesis-settings: cycle, batch, budget) are what the script resolves: change a default, and this fails until the
+    text follows."""
+    H = importlib.import_module("ppgi_her")
+    text = " ".join(open(os.path.join(ROOT, "README.md")).read().split())  # one line: sentences wrap anywhere
+    got = lambda pattern: [int(x) for x in re.search(pattern, text).groups()]
+    push, reach = (H.resolve_args(H.Args(env_id=e)) for e in ("FetchPush-v4", "FetchReach-v4"))
+    thesis = [
+        H.resolve_args(H.replace(H.cli_defaults(["--thesis-settings"]), env_id=e))
+        for e in ("FetchPush-v4", "FetchReach-v4")
+    ]
+    steps = lambda a: a.episodes_per_cycle * 50 * a.cycles_per_epoch // 1000  # an epoch (evaluation) in k steps
+    # "- 2-episode cycles (...), batch 1024, ..., a 50-episode evaluation every 10k steps (...), 600k steps
+    # (FetchReach: an evaluation every 2k steps, 20k steps)."
+    (cycle,) = got(r"- (\d+)-episode cycles \(\d+ critic and \d+ policy steps per \d+ env steps")
+    assert cycle == push.episodes_per_cycle == reach.episodes_per_cycle
+    (batch,) = got(r"the thesis 50 episodes\), batch (\d+),")
+    assert batch == push.batch_size == reach.batch_size
+    n_eval, every = got(r"a (\d+)-episode evaluation every (\d+)k steps")
+    assert n_eval == push.n_eval_episodes and every == steps(push)
+    total, reach_every, reach_total = got(
+        r"(\d+)k steps \(FetchReach: an evaluation every (\d+)k steps, (\d+)k steps\)"
+    )
+    assert (total, reach_every, reach_total) == (
+        push.total_timesteps // 1000,
+        steps(reach),
+        reach.total_timesteps // 1000,
+    )
+    nu_reach, nu_push = re.search(r"\| `--nu` \| ([\d.]+) FetchReach \(Fig. 8a\), ([\d.]+) the others", text).groups()
+    assert (float(nu_reach), float(nu_push)) == (reach.nu, push.nu)
+    # the flags table: "| `--episodes-per-cycle`, ... | 2 x 50 steps per cycle, an epoch every 10k steps (FetchReach
+    # 2k), N = M = 1024"
+    row = got(r"\| (\d+) x 50 steps per cycle, an epoch every (\d+)k steps \(FetchReach (\d+)k\), N = M = (\d+)")
+    assert row == [push.episodes_per_cycle, steps(push), steps(reach), push.batch_size]
+    # --thesis-settings: "50-episode cycles, batch 4096 as its 4 MPI workers x 1024, ..., 2M steps"
+    t_cycle, t_batch, t_total = got(
+        r"one learner: (\d+)-episode cycles, batch (\d+) as its 4 MPI workers x \d+, .*?(\d+)M steps\)"
+    )
+    assert (t_cycle, t_batch, t_total) == (
+        thesis[0].episodes_per_cycle,
+        thesis[0].batch_size,
+        thesis[0].total_timesteps // 10**6,
+    )
+    assert thesis[1].batch_size == int(re.search(r"batch 4096 / FetchReach (\d+),", text).group(1))

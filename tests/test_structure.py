@@ -71,13 +71,10 @@ def test_every_file_passes_ruff(command):
 def test_help_gives_one_paragraph_per_flag_and_no_none(script):
     """--help reads as one paragraph per flag: tyro keeps a docstring's line breaks inside its box (the source's
     continuation lines are indented), so every field's docstring is one line; and a None default prints what the run
-    makes of it ("per task", "none"), not `{None}|INT (default: None)`."""
+    makes of it ("per task", "none"), not `{None}|INT (default: None)` (tests/test_readme.py runs --help)."""
     import docstring_parser  # noqa: PLC0415 - what tyro reads the docstrings with
 
     module = __import__(script[:-3])
     helps = {p.arg_name: p.description for p in docstring_parser.parse_from_object(module.Args).params}
     assert set(helps) == {f.name for f in module.fields(module.Args)}  # a docstring under every field
-    assert not [k for k, v in helps.items() if "\n" in v]
-    p = subprocess.run([sys.executable, os.path.join(ROOT, script), "--help"], capture_output=True, text=True)
-    assert p.returncode == 0 and "--nu " in p.stdout, p.stderr
-    assert "{None}" not in p.stdout and "(default: None)" not in p.stdout
+    assert not [k for k, v in helps.items() if "\n" in v]  # the None defaults: test_readme.py's --help test
