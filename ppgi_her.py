@@ -150,6 +150,8 @@ class Args:
     """hidden layers of Q_w (the thesis 2; DDPG+HER and TQC 3)"""
     learn_std: bool = False
     """train log sigma with the PPO term (the original HER code); off: Sec. 4.2's constant sigma"""
+    ppo_correction: Literal["none", "decoupled"] = "none"
+    """`decoupled`: the PPO term and KL stop weighted by min(1, pi_theta_k / b), b D's sampler (Hilton et al. 2021)"""
     normalise: bool = True
     """standardise the networks' inputs by running mean and std (App. A.4); --no-normalise is Fig. 15's ablation"""
     strong_exploration: bool = True
@@ -433,6 +435,19 @@ def episode_starts(env, n):
     return starts
 
 
+def behaviour_logp(actor, norm, obs, goal, a, act_space, strong_exploration):
+    """log b(a|s) of make_policy's sampling at its actions: App. A.5's mixture of a uniform action on the box (0.2)
+    and N(mu, 0.6^2) (0.8), or N(mu, sigma^2) (for --ppo-correction decoupled)."""
+    mu = host_mean(actor)(net_input(jax.tree.map(np.asarray, norm), obs, goal, np))
+    std = 0.6 if strong_exploration else np.exp(np.asarray(actor.log_std))
+    log_gauss = np.sum(-0.5 * ((a - mu) / std) ** 2 - np.log(std) - 0.5 * math.log(2 * math.pi), -1)
+    if not strong_exploration:
+        return log_gauss
+    low, high = act_space.low, act_space.high
+    log_uniform = np.where(np.all((a >= low) & (a <= high), -1), -np.sum(np.log(high - low)), -np.inf)
+    return np.logaddexp(math.log(0.8) + log_gauss, math.log(0.2) + log_uniform)
+
+
 EVAL_KEYS = ("success_rate", "success_rate_any", "episodic_return")
 
 
@@ -600,17 +615,26 @@ class OnPolicyBatch(NamedTuple):
     goal: jax.Array
     action: jax.Array
     learning_signal: jax.Array  # Alg. 2 lines 13-19: A_hat without the control variate
+    behaviour_logp: jax.Array | None = None  # log b(a|s) of the sampling policy (--ppo-correction decoupled)
 
 
-def ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef):
-    """Eq. 36's first term as a loss, -PPO-clip(l), and its diagnostics."""
+def ppo_weight(logp_old, behaviour_logp):
+    """Decoupled PPO (Hilton et al. 2021): D's actions come from the behaviour policy b (App. A.5's mixture, not
+    pi_theta_k), so each sample of the PPO term is weighted by pi_theta_k(a|s) / b(a|s), truncated at 1 (as V-trace
+    truncates); the clip and the KL stop stay on pi_theta against pi_theta_k. None: weight 1 (the thesis)."""
+    return 1.0 if behaviour_logp is None else jnp.minimum(jnp.exp(logp_old - behaviour_logp), 1.0)
+
+
+def ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef, weight=1.0):
+    """Eq. 36's first term as a loss, -PPO-clip(l), and its diagnostics; `weight` per sample (ppo_weight)."""
     logp = actor.log_prob(x, a)
     # nu = 1 has no PPO term: its log-ratio is masked, else exp overflows and 0 * inf is NaN in every gradient.
     # The clamp keeps exp finite for nu < 1 too; ratios past e^20 carry no gradient through PPO's clip anyway.
     ratio = jnp.exp(jnp.clip(jnp.where(nu < 1, logp - logp_old, 0.0), -20.0, 20.0))
     clipped = jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef)
-    ppo = jnp.mean(jnp.minimum(ratio * learning_signal, clipped * learning_signal))
-    aux = dict(approx_kl=jnp.mean(logp_old - logp), clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef))
+    ppo = jnp.mean(weight * jnp.minimum(ratio * learning_signal, clipped * learning_signal))
+    kl = jnp.mean(weight * (logp_old - logp)) / jnp.mean(weight)  # KL(pi_theta_k || pi_theta) on the weighted D
+    aux = dict(approx_kl=kl, clipfrac=jnp.mean(jnp.abs(ratio - 1) > clip_coef))
     return -ppo, aux | dict(ppo_objective=ppo)
 
 
@@ -622,9 +646,9 @@ def q_loss(actor, critic, xq, action_l2=0.0):
     return -q + action_l2 * jnp.mean(mu**2), dict(q_objective=q)
 
 
-def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef, action_l2=0.0):
+def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef, action_l2=0.0, weight=1.0):
     """Eq. 36 as one loss (--mix sum): -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j))."""
-    ppo, aux = ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef)
+    ppo, aux = ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef, weight)
     q, q_aux = q_loss(actor, critic, xq, action_l2)
     return (1 - nu) * ppo + b * q, aux | q_aux
 
@@ -638,13 +662,14 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     logp_old = lax.stop_gradient(actor.log_prob(x, data.action))
     params, static = eqx.partition(actor, eqx.is_array)
     opt, grad = optax.adam(args.policy_lr), lambda f: eqx.filter_value_and_grad(f, has_aux=True)
-    ppo_args = (x, data.action, logp_old, data.learning_signal, nu, args.clip_coef)
+    weight = ppo_weight(logp_old, data.behaviour_logp)
+    ppo_args = (x, data.action, logp_old, data.learning_signal, nu, args.clip_coef, weight)
 
     def step(carry, qs):
         params, opt_state, stopped = carry
         actor, xq = eqx.combine(params, static), net_input(norm, *qs)
         if args.mix == "sum":  # Eq. 36 as written: one loss, one Adam
-            sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef, args.action_l2)
+            sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef, args.action_l2, weight)
             (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
             updates, new_opt_state = opt.update(grads, opt_state, params)
             if args.kl_stop == "ppo":  # the step the Q term alone would take, once the KL stop has halted PPO's
@@ -686,7 +711,8 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
     actor = eqx.combine(params, static)  # approx_kl: KL(pi_theta_k || pi_theta) of the policy the phase returns
-    stats |= dict(approx_kl=jnp.mean(logp_old - actor.log_prob(x, data.action)), policy_loss=loss[0], pi_iters=n)
+    kl = jnp.mean(weight * (logp_old - actor.log_prob(x, data.action))) / jnp.mean(weight)
+    stats |= dict(approx_kl=kl, policy_loss=loss[0], pi_iters=n)
     return actor, opt_state, stats
 
 
@@ -695,7 +721,8 @@ def grad_norms(actor, critic, norm, data: OnPolicyBatch, q_obs, q_goal, nu, args
     """Which term of Eq. 36 drives the policy: the norm of each term's gradient on the mean network at theta_k,
     the Q term's on the policy phase's first draw of M states. A kernel of its own, out of policy_phase's way."""
     x = net_input(norm, data.obs, data.goal)
-    ppo_args = (x, data.action, actor.log_prob(x, data.action), data.learning_signal, nu, args.clip_coef)
+    logp = actor.log_prob(x, data.action)
+    ppo_args = (x, data.action, logp, data.learning_signal, nu, args.clip_coef, ppo_weight(logp, data.behaviour_logp))
     g_ppo, _ = eqx.filter_grad(ppo_loss, has_aux=True)(actor, *ppo_args)
     g_q, _ = eqx.filter_grad(q_loss, has_aux=True)(actor, critic, net_input(norm, q_obs, q_goal), args.action_l2)
     return {
@@ -767,6 +794,7 @@ def train(args: Args, run):
     mib, capacity = sum(x.nbytes for x in buf[:5]) / 2**20, len(buf.rewards)
     print(f"replay buffer: {mib:.1f} MiB for {capacity} episodes ({capacity * T} transitions)", file=sys.stderr)
     rng, worker = np.random.default_rng(args.seed), concurrent.futures.ThreadPoolExecutor(1)
+    decoupled = args.ppo_correction == "decoupled"
     future_p = 1 - 1 / (1 + args.her_k) if args.her else 0.0  # Alg. 1: the share of relabelled transitions
     start, restored = 0, run.begin(num_cycles * E * T, (L, buf))
     if restored:
@@ -781,6 +809,7 @@ def train(args: Args, run):
         # Alg. 2 line 8: D, E episodes of the stochastic policy pi_theta_k
         space, norm = envs.single_action_space, (L.obs_stats.params(), L.goal_stats.params())
         ep = run_episodes(envs, make_policy(L.actor, norm, rng, space, args.strong_exploration), E, T)
+        actor_k, norm_k = L.actor, norm
         clock.append(time.time())
 
         # Alg. 2 line 9: B = B u D; then App. A.4: the normaliser, from this cycle's states and HER-sampled goals
@@ -804,7 +833,11 @@ def train(args: Args, run):
         adv, ret = advantages(L.value, norm, ep.obs, ep.goal, ep.reward, args.gamma, args.gae_lambda)
         # Alg. 2 lines 13-19 without the control variate: l = A_hat, b = nu
         obs, goal, action = ep.obs[:, :-1].reshape(E * T, -1), np.repeat(ep.goal, T, 0), ep.action.reshape(E * T, -1)
-        data = OnPolicyBatch(obs, goal, action, adv.T.reshape(-1))
+        # --ppo-correction decoupled: b(a|s) of the behaviour policy that sampled D (before this cycle's updates)
+        logp_b = (
+            behaviour_logp(actor_k, norm_k, obs, goal, action, space, args.strong_exploration) if decoupled else None
+        )
+        data = OnPolicyBatch(obs, goal, action, adv.T.reshape(-1), logp_b)
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta (q, above)
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
         pstats = grad_norms(L.actor, L.critic, norm, data, q.obs[0], q.goal[0], nu_j, args)  # at theta_k

@@ -178,6 +178,7 @@ FLIPPED = [  # (flag, a column the option changes in the first rows)
     (["--no-her"], "losses/q_target_mean"),
     (["--no-strong-exploration"], "losses/qf_loss"),
     (["--no-normalise"], "losses/qf_loss"),
+    (["--ppo-correction", "decoupled"], "losses/approx_kl"),
 ]
 
 
