@@ -448,13 +448,20 @@ def behaviour_logp(actor, norm, obs, goal, a, act_space, strong_exploration):
     return np.logaddexp(math.log(0.8) + log_gauss, math.log(0.2) + log_uniform)
 
 
-EVAL_KEYS = ("success_rate", "success_rate_any", "episodic_return")
+def lifted(ep: Episodes):
+    """The share of episodes whose achieved goal (the object, where the task has one) rose 5 cm above its start:
+    on FetchPickAndPlace, the episodes that lift it, which its goals in the air need and pushing never does."""
+    return np.mean((ep.ag[:, :, 2] - ep.ag[:, :1, 2]).max(1) > 0.05)
+
+
+EVAL_KEYS = ("success_rate", "success_rate_any", "episodic_return", "lifted")
 
 
 def evaluate(envs, actor, norm, n_episodes, T, frames=None, starts=None):
-    """Success and return of the deterministic mean action over n episodes (from `starts`, if given)."""
+    """Success, return and lifts of the deterministic mean action over n episodes (from `starts`, if given)."""
     ep = run_episodes(envs, make_policy(actor, norm, None, None, deterministic=True), n_episodes, T, frames, starts)
-    return dict(zip(EVAL_KEYS, map(float, (ep.success.mean(), ep.success_any.mean(), ep.reward.sum(1).mean()))))
+    values = ep.success.mean(), ep.success_any.mean(), ep.reward.sum(1).mean(), lifted(ep)
+    return dict(zip(EVAL_KEYS, map(float, values)))
 
 
 def model_like(env_id, config):
@@ -863,6 +870,7 @@ def train(args: Args, run):
         row = dict(global_step=global_step, epoch=epoch, cycle=cycle) | {"charts/nu": nu} | losses
         row |= {"charts/episodic_return": ep.reward.sum(1).mean(), "charts/success_rate": ep.success.mean()}
         row |= {"charts/success_rate_any": ep.success_any.mean(), "charts/policy_std": np.exp(L.actor.log_std).mean()}
+        row |= {"charts/lifted": lifted(ep)}
         mu = host_mean(L.actor)(net_input(jax.tree.map(np.asarray, norm), obs, goal, np))  # where a runaway shows first
         out_of_box = np.mean((mu < space.low) | (mu > space.high))
         row |= {"charts/mu_abs_mean": np.abs(mu).mean(), "charts/mu_out_of_box": out_of_box}

@@ -354,3 +354,13 @@ def test_behaviour_logp_is_the_density_make_policy_samples_from(strong):
     assert abs(np.exp(logp_k - logp_b).mean() - 1) < 0.03
     if not strong:  # b is pi_theta_k itself: weight 1
         np.testing.assert_allclose(logp_b, logp_k, rtol=1e-4, atol=1e-4)
+
+
+def test_lifted_counts_the_episodes_whose_object_rose_5_cm():
+    ag = np.zeros((3, T + 1, GD), np.float32)
+    ag[:, :, 2] = 0.42  # on the table
+    ag[0, 3:, 2] += 0.06  # lifted, then held
+    ag[1, 2, 2] += 0.04  # nudged, not lifted
+    ag[2, 1:, :2] += 0.3  # pushed along the table
+    ep = H.Episodes(None, ag, None, None, None, None, None)
+    assert H.lifted(ep) == pytest.approx(1 / 3)
