@@ -204,14 +204,21 @@ class Resumable(gym.Wrapper):
 
     @property
     def state(self):
-        u, elapsed = self.env.unwrapped, self.env.get_wrapper_attr("_elapsed_steps")
-        return dict(data=u.data, elapsed=elapsed, rng=u.np_random.bit_generator.state)
+        return dict(data=self.env.unwrapped.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=self.rng)
 
     @state.setter
     def state(self, s):
         mujoco.mj_copyData(self.env.unwrapped.data, self.env.unwrapped.model, s["data"])
         self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
-        self.env.unwrapped.np_random.bit_generator.state = s["rng"]
+        self.rng = s["rng"]
+
+    @property
+    def rng(self):  # the env's RNG alone, a small dict (a pickled MjData carries its MjModel: megabytes)
+        return self.env.unwrapped.np_random.bit_generator.state
+
+    @rng.setter
+    def rng(self, s):
+        self.env.unwrapped.np_random.bit_generator.state = s
 
 
 def make_env(env_id: str, render=False):

@@ -247,14 +247,21 @@ class Resumable(gym.Wrapper):
 
     @property
     def state(self):
-        u, elapsed = self.env.unwrapped, self.env.get_wrapper_attr("_elapsed_steps")
-        return dict(data=u.data, elapsed=elapsed, rng=u.np_random.bit_generator.state)
+        return dict(data=self.env.unwrapped.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=self.rng)
 
     @state.setter
     def state(self, s):
         mujoco.mj_copyData(self.env.unwrapped.data, self.env.unwrapped.model, s["data"])
         self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
-        self.env.unwrapped.np_random.bit_generator.state = s["rng"]
+        self.rng = s["rng"]
+
+    @property
+    def rng(self):  # the env's RNG alone, a small dict (a pickled MjData carries its MjModel: megabytes)
+        return self.env.unwrapped.np_random.bit_generator.state
+
+    @rng.setter
+    def rng(self, s):
+        self.env.unwrapped.np_random.bit_generator.state = s
 
 
 def make_env(env_id: str, render=False):
@@ -379,7 +386,7 @@ def run_episodes(envs, policy, n_episodes, T, frames=None, starts=None) -> Episo
     out = Episodes(*(np.zeros((E, *shape), np.float32) for shape in shapes), np.zeros(E, bool), np.zeros(E, bool))
     for i in (slice(j, j + n) for j in range(0, E, n)):
         if starts is not None:  # the envs left over in the last batch replay the last start; their episodes are cut
-            envs.set_attr("state", (starts + starts[-1:] * n)[i])
+            envs.set_attr("rng", (starts + starts[-1:] * n)[i])
         o, _ = envs.reset()
         out.goal[i] = o["desired_goal"]
         for t in range(T):
@@ -425,12 +432,13 @@ def make_policy(actor, norm, rng, act_space, strong_exploration=False, determini
 
 
 def episode_starts(env, n):
-    """The states that n episodes in a row of one env start from. A Fetch reset draws the object and the goal from
-    the env's RNG alone, and a step draws nothing, so envs set to these states and reset play the same n episodes as
-    `env` would, in parallel: evaluation runs on every env process and scores as one env seeded apart."""
+    """The RNG states that n episodes in a row of one env start from. A Fetch reset wipes the simulation
+    (mj_resetData) and draws the object and the goal from the env's RNG alone, and a step draws nothing, so envs set
+    to these and reset play the same n episodes as `env` would, in parallel: evaluation runs on every env process
+    and scores as one env seeded apart."""
     starts = []
     for _ in range(n):
-        starts.append(env.state)  # before the reset: an env set to it makes that same reset
+        starts.append(env.rng)  # before the reset: an env set to it makes that same reset
         env.reset()
     return starts
 

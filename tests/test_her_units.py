@@ -364,3 +364,20 @@ def test_lifted_counts_the_episodes_whose_object_rose_5_cm():
     ag[2, 1:, :2] += 0.3  # pushed along the table
     ep = H.Episodes(None, ag, None, None, None, None, None)
     assert H.lifted(ep) == pytest.approx(1 / 3)
+
+
+def test_evaluation_starts_are_rng_states_alone():
+    """What evaluation sends to each env process per episode is the RNG state (a small dict), not the env's MjData:
+    a pickled MjData carries its MjModel (about 9 MB for Fetch), and every one unpickled stays in the process's
+    memory (mujoco 3.11), so the eval processes grew by gigabytes within 200k steps until the OOM killer came."""
+    env = H.make_env("FetchPush-v4")()
+    env.reset(seed=3)
+    starts = H.episode_starts(env, 3)
+    assert all(isinstance(s, dict) and "data" not in s for s in starts) and len(H.pickle.dumps(starts)) < 10_000
+    again = H.make_env("FetchPush-v4")()
+    again.reset(seed=99)
+    again.rng = starts[1]  # set to the second start and reset: the second episode of `env`
+    replay = H.make_env("FetchPush-v4")()
+    replay.reset(seed=3)
+    replay.reset()
+    np.testing.assert_array_equal(again.reset()[0]["desired_goal"], replay.reset()[0]["desired_goal"])
