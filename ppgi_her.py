@@ -1063,7 +1063,7 @@ class Run(contextlib.ExitStack):
         if self.columns is None:
             self.columns = list(row)
             csv.DictWriter(self.csv, self.columns).writeheader()
-        csv.DictWriter(self.csv, self.columns).writerow(row)
+        csv.DictWriter(self.csv, self.columns, extrasaction="ignore").writerow(row)  # resumed: the run's columns
         self.csv.flush()
         self.bar.update(row["global_step"] - self.step)
         self.step, shown = row["global_step"], {k: row[k] for k in SHOWN if row.get(k, "") != ""}

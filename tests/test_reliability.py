@@ -414,3 +414,27 @@ def test_bad_reliability_flags_get_one_line(cli, tmp_path, script, args, message
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert code == 2 and lines == [f"{script}: error: {message}"], err
     assert not os.path.exists(tmp_path / "runs")
+
+
+def test_a_run_logged_with_fewer_columns_resumes_with_its_own(run, tmp_path):
+    """A run begun by an older script, which logged fewer columns (before charts/lifted, say), resumes under today's
+    and keeps its own columns. Defect it fails on: the CSV writer refusing the new keys (a traceback, exit 1)."""
+    assert run("ppgi_her.py", *TINY["ppgi_her.py"]).returncode == 0
+    run_dir = only_run(tmp_path)
+    path, ckpt = os.path.join(run_dir, "progress.csv"), os.path.join(run_dir, "checkpoint.ckpt")
+    with open(path, newline="") as f:
+        old = [{k: v for k, v in r.items() if k != "charts/lifted"} for r in csv.DictReader(f)]
+    with open(path, "w", newline="") as f:  # the run as the older script wrote it
+        writer = csv.DictWriter(f, list(old[0]))
+        writer.writeheader()
+        writer.writerows(old)
+    with open(ckpt, "rb") as f:
+        saved = pickle.load(f)
+    saved |= dict(columns=list(old[0]), progress_bytes=os.path.getsize(path))
+    with open(ckpt, "wb") as f:
+        pickle.dump(saved, f)
+    p = run("ppgi_her.py", "--resume", os.path.relpath(run_dir, tmp_path), "--total-timesteps", "500")
+    assert p.returncode == 0, p.stderr
+    with open(path, newline="") as f:
+        resumed = list(csv.DictReader(f))
+    assert [int(r["global_step"]) for r in resumed] == [100, 200, 300, 400, 500] and list(resumed[-1]) == list(old[0])
