@@ -266,7 +266,7 @@ class Resumable(gym.Wrapper):
 
 def make_env(env_id: str, render=False):
     kw = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
-    return lambda: Resumable(gym.make(env_id, **kw))  # Resumable: checkpoints hold the env's whole state
+    return lambda: Resumable(gym.make(env_id, **kw))  # Resumable: checkpoints hold the env's RNG
 
 
 def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
@@ -418,9 +418,10 @@ def make_policy(actor, norm, rng, act_space, strong_exploration=False, determini
     mean, std, norm = host_mean(actor), np.exp(np.asarray(actor.log_std)), jax.tree.map(np.asarray, norm)
 
     def policy(obs, goal):
-        mu = mean(net_input(norm, obs, goal, np))
-        if deterministic:
-            return mu
+        x = net_input(norm, obs, goal, np)
+        if deterministic:  # row by row: a batched matmul rounds apart from one row's, and contacts amplify the bit;
+            return np.concatenate([mean(row[None]) for row in x])  # so no episode depends on the envs beside it
+        mu = mean(x)
         if not strong_exploration:
             return mu + std * rng.standard_normal(mu.shape).astype(np.float32)
         # Appendix A.5, the thesis' reading of HER's exploration; the PPO ratio still uses pi_theta_k, as HER's code did
@@ -814,8 +815,8 @@ def train(args: Args, run):
     start, restored = 0, run.begin(num_cycles * E * T, (L, buf))
     if restored:
         (L, buf), host = restored
-        envs.set_attr("state", host["envs"])
-        eval_env.state = host["eval_env"]
+        envs.set_attr("rng", host["envs"])
+        eval_env.rng = host["eval_env"]
         rng.bit_generator.state, start = host["rng"], host["cycle"]
 
     for cycle in range(start, num_cycles):
@@ -885,7 +886,8 @@ def train(args: Args, run):
         row |= {f"eval/{k}": ev.get(k, "") for k in EVAL_KEYS}
         run.log(row | dict(zip(["time/rollout", "time/critic", "time/policy", "time/value"], np.diff(clock))))
         model = (L.actor, L.critic, L.obs_stats, L.goal_stats)
-        envs_state = lambda: dict(envs=envs.get_attr("state"), eval_env=eval_env.state)
+        # every cycle and evaluation episode begins with a reset, which wipes the simulation: the RNGs are the envs'
+        envs_state = lambda: dict(envs=envs.get_attr("rng"), eval_env=eval_env.rng)  # whole state at a cycle's end
         snapshot = lambda: ((L, filled(buf)), dict(cycle=cycle + 1, rng=rng.bit_generator.state) | envs_state(), model)
         run.end_round(global_step, epoch, epoch_end, snapshot)
 
