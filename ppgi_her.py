@@ -815,8 +815,9 @@ def train(args: Args, run):
     start, restored = 0, run.begin(num_cycles * E * T, (L, buf))
     if restored:
         (L, buf), host = restored
-        envs.set_attr("rng", host["envs"])
-        eval_env.rng = host["eval_env"]
+        rng_of = lambda s: s.get("rng", s)  # a checkpoint of an older version holds each env's whole state
+        envs.set_attr("rng", [rng_of(s) for s in host["envs"]])
+        eval_env.rng = rng_of(host.get("eval_env") or host["eval_envs"][0])
         rng.bit_generator.state, start = host["rng"], host["cycle"]
 
     for cycle in range(start, num_cycles):

@@ -438,3 +438,25 @@ def test_a_run_logged_with_fewer_columns_resumes_with_its_own(run, tmp_path):
     with open(path, newline="") as f:
         resumed = list(csv.DictReader(f))
     assert [int(r["global_step"]) for r in resumed] == [100, 200, 300, 400, 500] and list(resumed[-1]) == list(old[0])
+
+
+def test_a_checkpoint_holding_whole_env_states_resumes_as_one_holding_their_rngs(run, tmp_path):
+    """ppgi_her.py's checkpoints hold each env's RNG state (every cycle begins with a reset); those of older versions
+    held each env's whole state, and the one in-process evaluation env's as `eval_envs`. Both resume to the same
+    rows. Defect it fails on: the older form handed to the RNG setter (a ValueError traceback)."""
+    assert run("ppgi_her.py", *TINY["ppgi_her.py"]).returncode == 0
+    new = only_run(tmp_path)
+    old = os.path.join(tmp_path, "runs", "older")
+    shutil.copytree(new, old)
+    ckpt = os.path.join(old, "checkpoint.ckpt")
+    with open(ckpt, "rb") as f:
+        saved = pickle.load(f)
+    whole = lambda rng: dict(data=None, elapsed=0, rng=rng)  # the older form (its MjData is not read)
+    host = saved["host"]
+    host |= dict(envs=[whole(r) for r in host["envs"]], eval_envs=[whole(host.pop("eval_env"))])
+    with open(ckpt, "wb") as f:
+        pickle.dump(saved, f)
+    for d in (new, old):
+        p = run("ppgi_her.py", "--resume", os.path.relpath(d, tmp_path), "--total-timesteps", "500")
+        assert p.returncode == 0, p.stderr
+    assert rows(old) == rows(new) and len(rows(new)) == 5
