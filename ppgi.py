@@ -204,21 +204,14 @@ class Resumable(gym.Wrapper):
 
     @property
     def state(self):
-        return dict(data=self.env.unwrapped.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=self.rng)
+        u, elapsed = self.env.unwrapped, self.env.get_wrapper_attr("_elapsed_steps")
+        return dict(data=u.data, elapsed=elapsed, rng=u.np_random.bit_generator.state)
 
     @state.setter
     def state(self, s):
         mujoco.mj_copyData(self.env.unwrapped.data, self.env.unwrapped.model, s["data"])
         self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
-        self.rng = s["rng"]
-
-    @property
-    def rng(self):  # the env's RNG alone, a small dict (a pickled MjData carries its MjModel: megabytes)
-        return self.env.unwrapped.np_random.bit_generator.state
-
-    @rng.setter
-    def rng(self, s):
-        self.env.unwrapped.np_random.bit_generator.state = s
+        self.env.unwrapped.np_random.bit_generator.state = s["rng"]
 
 
 def make_env(env_id: str, render=False):
@@ -550,7 +543,7 @@ def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
     actor = eqx.combine(params, static)  # approx_kl: KL(pi_theta_k || pi_theta) of the policy the phase returns
-    stats |= dict(approx_kl=jnp.mean(logp_old - actor.log_prob(data.obs, data.action)), policy_loss=loss[0], pi_iters=n)
+    stats |= dict(approx_kl=ppo_loss(actor, *ppo_args)[1]["approx_kl"], policy_loss=loss[0], pi_iters=n)
     return actor, opt_state, stats
 
 

@@ -10,7 +10,6 @@ Sections in Alg. 2's order, train() last, run plumbing below the fence. Usage: p
 """
 
 import atexit
-import concurrent.futures
 import contextlib
 import csv
 import importlib.util
@@ -32,7 +31,6 @@ import equinox as eqx
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import optax
 import tyro
@@ -243,20 +241,11 @@ SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU render
 
 
 class Resumable(gym.Wrapper):
-    """An env whose whole state (MjData, time-limit counter, RNG) reads and writes as `state`: resumed bit for bit."""
+    """An env whose RNG state reads and writes as `rng`, a small dict: all a Fetch env's state where every cycle and
+    evaluation episode begins (a reset, which wipes the simulation). A pickled MjData would carry its MjModel."""
 
     @property
-    def state(self):
-        return dict(data=self.env.unwrapped.data, elapsed=self.env.get_wrapper_attr("_elapsed_steps"), rng=self.rng)
-
-    @state.setter
-    def state(self, s):
-        mujoco.mj_copyData(self.env.unwrapped.data, self.env.unwrapped.model, s["data"])
-        self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
-        self.rng = s["rng"]
-
-    @property
-    def rng(self):  # the env's RNG alone, a small dict (a pickled MjData carries its MjModel: megabytes)
+    def rng(self):
         return self.env.unwrapped.np_random.bit_generator.state
 
     @rng.setter
@@ -727,8 +716,7 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
     actor = eqx.combine(params, static)  # approx_kl: KL(pi_theta_k || pi_theta) of the policy the phase returns
-    kl = jnp.mean(weight * (logp_old - actor.log_prob(x, data.action))) / jnp.mean(weight)
-    stats |= dict(approx_kl=kl, policy_loss=loss[0], pi_iters=n)
+    stats |= dict(approx_kl=ppo_loss(actor, *ppo_args)[1]["approx_kl"], policy_loss=loss[0], pi_iters=n)
     return actor, opt_state, stats
 
 
@@ -809,7 +797,7 @@ def train(args: Args, run):
     buf = buffer_init(args.buffer_size // T, T, obs_dim, goal_dim, act_dim)  # allocated in full: it never grows
     mib, capacity = sum(x.nbytes for x in buf[:5]) / 2**20, len(buf.rewards)
     print(f"replay buffer: {mib:.1f} MiB for {capacity} episodes ({capacity * T} transitions)", file=sys.stderr)
-    rng, worker = np.random.default_rng(args.seed), concurrent.futures.ThreadPoolExecutor(1)
+    rng = np.random.default_rng(args.seed)
     decoupled = args.ppo_correction == "decoupled"
     future_p = 1 - 1 / (1 + args.her_k) if args.her else 0.0  # Alg. 1: the share of relabelled transitions
     start, restored = 0, run.begin(num_cycles * E * T, (L, buf))
@@ -837,12 +825,9 @@ def train(args: Args, run):
             L = L._replace(obs_stats=L.obs_stats.update(ep.obs), goal_stats=L.goal_stats.update(fresh.goal))
         norm = (L.obs_stats.params(), L.goal_stats.params())
 
-        # Alg. 2 lines 10-11: critic_iters steps on HER minibatches from B, then the Polyak update. The kernel runs on
-        # a thread of its own (XLA releases the GIL) while the host draws line 20's states: M fresh ones per step
+        # Alg. 2 lines 10-11: critic_iters steps on HER minibatches from B, then the Polyak update
         mbs = sample_batches(buf, rng, args.critic_iters, args.batch_size, future_p, compute_reward)
-        job = worker.submit(critic_phase, L.critic, L.critic_target, L.critic_opt, L.actor, norm, mbs, args)
-        q = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, recent=args.eta == "recent")
-        critic, target, opt, qstats = job.result()
+        critic, target, opt, qstats = critic_phase(L.critic, L.critic_target, L.critic_opt, L.actor, norm, mbs, args)
         L = L._replace(critic=critic, critic_target=target, critic_opt=opt)
         clock.append(time.time())
 
@@ -855,7 +840,8 @@ def train(args: Args, run):
             behaviour_logp(actor_k, norm_k, obs, goal, action, space, args.strong_exploration) if decoupled else None
         )
         data = OnPolicyBatch(obs, goal, action, adv.T.reshape(-1), logp_b)
-        # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta (q, above)
+        # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states (and goals only) from B drawn by eta
+        q = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, recent=args.eta == "recent")
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
         pstats = grad_norms(L.actor, L.critic, norm, data, q.obs[0], q.goal[0], nu_j, args)  # at theta_k
         actor, opt, stats = policy_phase(L.actor, L.actor_opt, L.critic, norm, data, q.obs, q.goal, nu_j, nu_j, args)
@@ -897,7 +883,6 @@ def train(args: Args, run):
     envs.close()
     eval_envs.close()
     eval_env.close()
-    worker.shutdown()
 
 
 # ---- run plumbing: nothing below this line changes what is learned ----

@@ -597,7 +597,8 @@ def slurm_argv(run, cpus):
     argv = run.argv()
     if "--num-envs" in run.flags:
         return argv
-    sys.path.insert(0, ROOT)
+    if ROOT not in sys.path:
+        sys.path.insert(0, ROOT)
     module = importlib.import_module(run.script[:-3])
     args = tyro.cli(module.Args, args=argv[1:], default=module.cli_defaults(argv[1:]))
     per_round = args.episodes_per_cycle if run.script == "ppgi_her.py" else args.steps_per_epoch
