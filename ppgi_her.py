@@ -153,7 +153,11 @@ class Args:
     normalise: bool = True
     """standardise the networks' inputs by running mean and std (App. A.4); --no-normalise is Fig. 15's ablation"""
     strong_exploration: bool = True
-    """Appendix A.5: with probability 0.2 a uniform random action, else a Gaussian sample with std 0.6"""
+    """Appendix A.5: with probability --random-eps a uniform random action, else a Gaussian sample, std --noise-eps"""
+    random_eps: float = 0.2
+    """App. A.5's uniform share (0.2; HER's baselines code and DDPG + HER: 0.3)"""
+    noise_eps: float = 0.6
+    """App. A.5's Gaussian std about mu, in action units (0.6; HER's baselines code and DDPG + HER: 0.2)"""
     n_eval_episodes: int = 50
     """evaluation episodes with the deterministic mean action, every epoch and at the end (thesis: 10)"""
 
@@ -170,8 +174,8 @@ POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_ite
     cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
     critic_width critic_depth""".split()
 NON_NEGATIVE, FRACTIONS = (
-    ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs"],
-    ["nu", "nu_end", "gamma", "gae_lambda", "polyak"],
+    ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs", "noise_eps"],
+    ["nu", "nu_end", "gamma", "gae_lambda", "polyak", "random_eps"],
 )
 ROUND = "cycle"
 steps_per_round = lambda args: args.episodes_per_cycle * gym.spec(args.env_id).max_episode_steps
@@ -402,8 +406,9 @@ def host_mean(actor):
     return mean
 
 
-def make_policy(actor, norm, rng, act_space, strong_exploration=False, deterministic=False):
-    """Behaviour policy on the host: one mean forward per vector step for all envs, the noise from numpy."""
+def make_policy(actor, norm, rng, act_space, explore=None, deterministic=False):
+    """Behaviour policy on the host: one mean forward per vector step for all envs, the noise from numpy.
+    explore: (random_eps, noise_eps) of App. A.5's strong exploration, or None for a ~ pi_theta."""
     mean, std, norm = host_mean(actor), np.exp(np.asarray(actor.log_std)), jax.tree.map(np.asarray, norm)
 
     def policy(obs, goal):
@@ -411,12 +416,13 @@ def make_policy(actor, norm, rng, act_space, strong_exploration=False, determini
         if deterministic:  # row by row: a batched matmul rounds apart from one row's, and contacts amplify the bit;
             return np.concatenate([mean(row[None]) for row in x])  # so no episode depends on the envs beside it
         mu = mean(x)
-        if not strong_exploration:
+        if explore is None:
             return mu + std * rng.standard_normal(mu.shape).astype(np.float32)
         # Appendix A.5, the thesis' reading of HER's exploration; the PPO ratio still uses pi_theta_k, as HER's code did
-        a = mu + 0.6 * rng.standard_normal(mu.shape).astype(np.float32)
+        random_eps, noise_eps = explore
+        a = mu + noise_eps * rng.standard_normal(mu.shape).astype(np.float32)
         uniform = rng.uniform(act_space.low, act_space.high, mu.shape).astype(np.float32)
-        return np.where(rng.random((len(mu), 1)) < 0.2, uniform, a)
+        return np.where(rng.random((len(mu), 1)) < random_eps, uniform, a)
 
     return policy
 
@@ -433,17 +439,17 @@ def episode_starts(env, n):
     return starts
 
 
-def behaviour_logp(actor, norm, obs, goal, a, act_space, strong_exploration):
-    """log b(a|s) of make_policy's sampling at its actions: App. A.5's mixture of a uniform action on the box (0.2)
-    and N(mu, 0.6^2) (0.8), or N(mu, sigma^2) (for --ppo-correction decoupled)."""
+def behaviour_logp(actor, norm, obs, goal, a, act_space, explore):
+    """log b(a|s) of make_policy's sampling at its actions: App. A.5's mixture of a uniform action on the box
+    (random_eps) and N(mu, noise_eps^2), or N(mu, sigma^2) (explore None), for --ppo-correction decoupled."""
     mu = host_mean(actor)(net_input(jax.tree.map(np.asarray, norm), obs, goal, np))
-    std = 0.6 if strong_exploration else np.exp(np.asarray(actor.log_std))
+    std = explore[1] if explore else np.exp(np.asarray(actor.log_std))
     log_gauss = np.sum(-0.5 * ((a - mu) / std) ** 2 - np.log(std) - 0.5 * math.log(2 * math.pi), -1)
-    if not strong_exploration:
+    if not explore:
         return log_gauss
-    low, high = act_space.low, act_space.high
+    low, high, p = act_space.low, act_space.high, explore[0]
     log_uniform = np.where(np.all((a >= low) & (a <= high), -1), -np.sum(np.log(high - low)), -np.inf)
-    return np.logaddexp(math.log(0.8) + log_gauss, math.log(0.2) + log_uniform)
+    return np.logaddexp(math.log(1 - p) + log_gauss, math.log(p) + log_uniform) if p > 0 else log_gauss
 
 
 def lifted(ep: Episodes):
@@ -799,6 +805,7 @@ def train(args: Args, run):
     print(f"replay buffer: {mib:.1f} MiB for {capacity} episodes ({capacity * T} transitions)", file=sys.stderr)
     rng = np.random.default_rng(args.seed)
     decoupled = args.ppo_correction == "decoupled"
+    explore = (args.random_eps, args.noise_eps) if args.strong_exploration else None  # App. A.5
     future_p = 1 - 1 / (1 + args.her_k) if args.her else 0.0  # Alg. 1: the share of relabelled transitions
     start, restored = 0, run.begin(num_cycles * E * T, (L, buf))
     if restored:
@@ -813,7 +820,7 @@ def train(args: Args, run):
         nu = nu_at(epoch, args)
         # Alg. 2 line 8: D, E episodes of the stochastic policy pi_theta_k
         space, norm = envs.single_action_space, (L.obs_stats.params(), L.goal_stats.params())
-        ep = run_episodes(envs, make_policy(L.actor, norm, rng, space, args.strong_exploration), E, T)
+        ep = run_episodes(envs, make_policy(L.actor, norm, rng, space, explore), E, T)
         actor_k, norm_k = L.actor, norm
         clock.append(time.time())
 
@@ -837,7 +844,7 @@ def train(args: Args, run):
         obs, goal, action = ep.obs[:, :-1].reshape(E * T, -1), np.repeat(ep.goal, T, 0), ep.action.reshape(E * T, -1)
         # --ppo-correction decoupled: b(a|s) of the behaviour policy that sampled D (before this cycle's updates)
         logp_b = (
-            behaviour_logp(actor_k, norm_k, obs, goal, action, space, args.strong_exploration) if decoupled else None
+            behaviour_logp(actor_k, norm_k, obs, goal, action, space, explore) if decoupled else None
         )
         data = OnPolicyBatch(obs, goal, action, adv.T.reshape(-1), logp_b)
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states (and goals only) from B drawn by eta
