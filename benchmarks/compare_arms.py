@@ -16,11 +16,11 @@ little more than the sampling spread.
 """
 
 import argparse
-import csv
 import math
 import sys
 
 import matplotlib
+from runs_csv import first_reaching, read_progress
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -28,15 +28,15 @@ from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 
 def evals(path, metric):
-    with open(path, newline="") as f:
-        return [(int(r["global_step"]), float(r[metric])) for r in csv.DictReader(f) if r[metric]]
+    return [(int(r["global_step"]), float(r[metric])) for r in read_progress(path) if r[metric]]
 
 
 def steadiness(runs, window, episodes, window_from=None):
     """One arm's row: runs is a list of [(step, success)], one per seed."""
     firsts, after, win, within, binom, jumps = [], [], [], [], [], []
     for pts in runs:
-        hit = next((s for s, v in pts if v >= 0.9), None)
+        reached = first_reaching(pts, 0.9)
+        hit = reached[0] if reached else None
         firsts.append(hit)
         after += [v for s, v in pts if hit is not None and s >= hit]
         last = [v for s, v in pts if (s >= window_from if window_from is not None else s > pts[-1][0] - window)]

@@ -7,21 +7,20 @@ it stays >= 0.8.
 """
 
 import argparse
-import csv
 import os
 import re
 import shutil
 import sys
 
 import matplotlib
+from runs_csv import first_reaching, read_progress
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
 def evals(path, metric, label_by=("seed",)):
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = read_progress(path)
     seed = None
     config = os.path.join(os.path.dirname(path), "config.json")
     if os.path.exists(config):
@@ -32,10 +31,6 @@ def evals(path, metric, label_by=("seed",)):
     elif re.fullmatch(r"seed\d+\.csv", os.path.basename(path)):  # a copy made by --copy-csv-to
         seed = int(os.path.basename(path)[4:-4])
     return seed, [(int(r["global_step"]), float(r["wall_time"]) / 60, float(r[metric])) for r in rows if r[metric]]
-
-
-def first(points, threshold):
-    return next(((s, m) for s, m, v in points if v >= threshold), None)
 
 
 def holds_from(points, threshold):
@@ -76,9 +71,9 @@ def main(argv=None):
         axes[1].plot([m for _, m, _ in pts], [v for _, _, v in pts], "o-", ms=2, label=label)
         cells = []
         for threshold in (0.5, 0.9):
-            hit = first(pts, threshold)
+            hit = first_reaching(pts, threshold)
             cells.append(f"{hit[0]:,} ({hit[1]:.1f})" if hit else "-")
-        hit = first(pts, 0.9)
+        hit = first_reaching(pts, 0.9)
         later = [v for s, _, v in pts if hit and s >= hit[0]]
         after = f"{min(later):.2f}" if hit else "-"
         share = f"{sum(v >= 0.8 for v in later) / len(later):.0%} of {len(later)}" if hit else "-"

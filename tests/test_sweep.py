@@ -127,7 +127,7 @@ def test_task_scores_and_iqm_intervals():
     """Returns of each task are scaled by the lowest and highest final return of the experiment on it; the IQM of
     4 seeds is the mean of the middle 2, and seeds that agree give an interval of width 0."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-    import sweep  # noqa: PLC0415
+    import sweep_stats  # noqa: PLC0415
 
     rows = []
     for env_id, scale in (("A", 1.0), ("B", 100.0)):
@@ -135,28 +135,29 @@ def test_task_scores_and_iqm_intervals():
             for step in (10, 20):
                 for label, v in (("spread", seed), ("same", 3.0), ("early dip", -50.0 if step == 10 else 1.0)):
                     rows.append(dict(label=label, env_id=env_id, seed=seed, global_step=step, value=scale * v))
-    steps, vals, seeds = sweep.task_scores(rows, "spread", ("A", "B"))
+    steps, vals, seeds = sweep_stats.task_scores(rows, "spread", ("A", "B"))
     assert list(steps) == [10, 20] and seeds == [0, 1, 2, 3] and vals.shape == (4, 2, 2)
     np.testing.assert_allclose(vals[:, 0].T, [[0, 1 / 3, 2 / 3, 1]] * 2)  # the finals span 0..3; the dip is no bound
     np.testing.assert_allclose(vals[:, 0], vals[:, 1])  # task B's scale is gone
-    _, one, _ = sweep.task_scores(rows, "spread", ("B",))  # one task: the raw values
+    _, one, _ = sweep_stats.task_scores(rows, "spread", ("B",))  # one task: the raw values
     np.testing.assert_allclose(one[:, 0, 0], [0, 100, 200, 300])
-    iqm, lo, hi = sweep.iqm_interval(one, reps=200)
+    iqm, lo, hi = sweep_stats.iqm_interval(one, reps=200)
     np.testing.assert_allclose(iqm, [150, 150])
     assert np.all(lo < iqm) and np.all(iqm < hi)
     np.testing.assert_allclose(
-        np.stack(sweep.iqm_interval(sweep.task_scores(rows, "same", ("B",))[1], reps=200)), 300.0
+        np.stack(sweep_stats.iqm_interval(sweep_stats.task_scores(rows, "same", ("B",))[1], reps=200)), 300.0
     )
-    assert sweep.task_scores(rows, "spread", ("A", "missing")) is None
+    assert sweep_stats.task_scores(rows, "spread", ("A", "missing")) is None
 
 
 def test_success_rates_of_two_tasks_are_averaged_unscaled():
     """Success rates share the scale [0, 1]: the "all tasks" curve of a two-task Fetch figure is their IQM as they
     are, not rescaled by the final range (which would turn finals of 0 and 0.1 into 0 and 1)."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-    import sweep  # noqa: PLC0415
+    import sweep_stats  # noqa: PLC0415
+    from experiments import EXPERIMENTS  # noqa: PLC0415
 
-    exp = sweep.EXPERIMENTS["fig13"]
+    exp = EXPERIMENTS["fig13"]
     [label] = exp.runs
     rows = [
         dict(label=label, env_id=env_id, seed=seed, global_step=step, value=v)
@@ -164,7 +165,7 @@ def test_success_rates_of_two_tasks_are_averaged_unscaled():
         for seed in (1, 2)
         for step, v in ((2000, early), (4000, final))
     ]
-    _, scores, *_ = sweep.estimates(exp, rows)[exp.env_ids][label]
+    _, scores, *_ = sweep_stats.estimates(exp, rows)[exp.env_ids][label]
     np.testing.assert_allclose(scores[:, :, 0], [[0.2, 0.3]] * 2)
     np.testing.assert_allclose(scores[:, :, 1], [[0.0, 0.1]] * 2)
 
@@ -181,6 +182,7 @@ def test_every_experiment_runs_flags_the_scripts_accept():
 
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     sweep = importlib.import_module("sweep")
+    sweep_stats = importlib.import_module("sweep_stats")
     checked = set()
     for name, exp in sweep.EXPERIMENTS.items():
         for budget in exp.budgets:
@@ -189,7 +191,7 @@ def test_every_experiment_runs_flags_the_scripts_accept():
                 module = importlib.import_module(r.script[:-3])
                 args = tyro.cli(module.Args, args=argv, default=module.cli_defaults(argv))
                 args = module.check_args(args)
-                text = sweep.figure_title(exp, budget) + " ".join(exp.panels)  # what its figure says of the batch
+                text = sweep_stats.figure_title(exp, budget) + " ".join(exp.panels)  # what its figure says of the batch
                 for n, k, workers in re.findall(r"batch (\d+)(?: x (\d+)| on each of (\d+))?", text):
                     assert args.batch_size == int(n) * int(k or workers or 1), (name, budget, r.label, text)
                 assert args.env_id.endswith("-v4") or args.env_id.endswith("-v5"), (name, budget, r.label)
@@ -209,9 +211,10 @@ def test_tables_stand_beside_the_thesis_numbers(tmp_path):
     """Tables 1-2 read as Sec. 6.3.2 reads them (FetchPush's 0.23 at batch 1024, lr 0.001, std 0.4; SE beside it
     0.21), every run of `tables` has its printed number, and the summary carries it beside ours."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-    import sweep  # noqa: PLC0415
+    import sweep_stats  # noqa: PLC0415
+    from experiments import EXPERIMENTS  # noqa: PLC0415
 
-    exp = sweep.EXPERIMENTS["tables"]
+    exp = EXPERIMENTS["tables"]
     assert set(exp.reference) == {(env, label) for env in exp.env_ids for label in exp.runs}
     assert exp.reference[("FetchPush-v4", "lr=0.001, batch=1024, std=0.4")] == 0.23
     assert exp.reference[("FetchPush-v4", "lr=0.001, batch=1024, SE")] == 0.21
@@ -222,8 +225,8 @@ def test_tables_stand_beside_the_thesis_numbers(tmp_path):
         dict(label=label, env_id="FetchPush-v4", seed=1, global_step=step, value=v)
         for step, v in ((2000, 0.0), (4000, 0.1))
     ]
-    est = sweep.estimates(exp, rows)
-    [rec] = sweep.summarise("tables", "small", est, str(tmp_path))
+    est = sweep_stats.estimates(exp, rows)
+    [rec] = sweep_stats.summarise("tables", "small", est, str(tmp_path))
     assert (rec["env_id"], rec["label"], rec["final_iqm"], rec["thesis"]) == ("FetchPush-v4", label, 0.1, 0.23)
-    sweep.plot("tables", "small", est, str(tmp_path))
+    sweep_stats.plot("tables", "small", est, str(tmp_path))
     assert (tmp_path / "tables_small.png").stat().st_size > 0
