@@ -529,36 +529,45 @@ def q_term_states(buf: Buffer, key, args: Args):
     return buf.data.obs[sample_indices(key, buf, args.policy_batch_size, args.eta == "recent")]
 
 
+def mixed_update(opt, opt_state, params, g_ppo, g_q, nu, b):
+    """--mix update: each term of Eq. 36 its own Adam, their steps mixed by its weights. Adam's normalisation of the
+    summed gradient would give the larger term the step, whatever nu says; so nu = 0 is PPO's step exactly, nu = 1
+    the Q term's. Returns the step and the two Adam states."""
+    u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
+    u_q, s_q = opt.update(g_q, opt_state[1], params)
+    # a term of weight 0 keeps its Adam state: nu annealed down from 1 starts PPO's Adam afresh, not from moments
+    # decayed by the hold's zero gradients (and a bias correction long gone)
+    keep = lambda w, new, old: jax.tree.map(lambda n, o: jnp.where(w > 0, n, o), new, old)
+    s_ppo, s_q = keep(1 - nu, s_ppo, opt_state[0]), keep(b, s_q, opt_state[1])
+    return jax.tree.map(lambda u, v: (1 - nu) * u + b * v, u_ppo, u_q), (s_ppo, s_q)
+
+
 @eqx.filter_jit
 def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key, nu, b, args: Args):
-    """Alg. 2 lines 20-21: pi_iters full-batch Adam steps, a fresh draw of M states from B per step by eta.
+    """Alg. 2 lines 20-21: pi_iters full-batch Adam steps on Eq. 36, a fresh draw of M states from B per step by eta.
     Early stop when approx. KL > 1.5 x target (only if nu < 1)."""
     logp_old = lax.stop_gradient(actor.log_prob(data.obs, data.action))
     params, static = eqx.partition(actor, eqx.is_array)
     opt, grad = optax.adam(args.policy_lr), lambda f: eqx.filter_value_and_grad(f, has_aux=True)
     ppo_args = (data.obs, data.action, logp_old, data.learning_signal, nu, args.clip_coef)
 
+    def summed(actor, xq, params, opt_state):  # --mix sum, Eq. 36 as written: one loss, one Adam
+        (loss, aux), grads = grad(policy_loss)(actor, critic, *ppo_args[:4], xq, nu, b, args.clip_coef)
+        return loss, aux, opt.update(grads, opt_state, params)
+
+    def mixed(actor, xq, params, opt_state):  # --mix update
+        (ppo, aux), g_ppo = grad(ppo_loss)(actor, *ppo_args)
+        (q, q_aux), g_q = grad(q_loss)(actor, critic, xq)
+        return (1 - nu) * ppo + b * q, aux | q_aux, mixed_update(opt, opt_state, params, g_ppo, g_q, nu, b)
+
+    update = summed if args.mix == "sum" else mixed
+
     def step(carry, k):
         params, opt_state, stopped = carry
         actor, xq = eqx.combine(params, static), q_term_states(buf, k, args)
-        if args.mix == "sum":  # Eq. 36 as written: one loss, one Adam
-            sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef)
-            (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
-            updates, new_opt_state = opt.update(grads, opt_state, params)
-        else:  # each term its own Adam, their steps mixed by the weights of Eq. 36: Adam's normalisation of the
-            # summed gradient would give the larger term the step, whatever nu says. nu = 0 is PPO's step exactly.
-            (ppo, aux), g_ppo = grad(ppo_loss)(actor, *ppo_args)
-            (q, q_aux), g_q = grad(q_loss)(actor, critic, xq)
-            u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
-            u_q, s_q = opt.update(g_q, opt_state[1], params)
-            # a term of weight 0 leaves its Adam state as it was: nu annealed down from 1 starts PPO's Adam afresh,
-            # not from moments decayed by the zero gradients of the hold (and a bias correction long gone)
-            keep = lambda w, new, old: jax.tree.map(lambda n, o: jnp.where(w > 0, n, o), new, old)
-            s_ppo, s_q = keep(1 - nu, s_ppo, opt_state[0]), keep(b, s_q, opt_state[1])
-            updates, new_opt_state = jax.tree.map(lambda u, v: (1 - nu) * u + b * v, u_ppo, u_q), (s_ppo, s_q)
-            loss, aux = (1 - nu) * ppo + b * q, aux | q_aux
+        loss, aux, (updates, new_state) = update(actor, xq, params, opt_state)
         stopped = stopped | ((aux["approx_kl"] > 1.5 * args.target_kl) & (nu < 1))
-        new = (eqx.apply_updates(params, updates), new_opt_state)
+        new = (eqx.apply_updates(params, updates), new_state)
         params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), (params, opt_state), new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
 
@@ -578,7 +587,8 @@ def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key
 @eqx.filter_jit
 def grad_norms(actor, critic, data: OnPolicyBatch, buf: Buffer, key, nu, args: Args):
     """Which term of Eq. 36 drives the policy: the norm of each term's gradient on the mean network at theta_k,
-    the Q term's on the policy phase's first draw of M states. A kernel of its own, out of policy_phase's way."""
+    the Q term's on the policy phase's first draw of M states. A kernel of its own: computed inside policy_phase,
+    they change how XLA compiles the phase's steps, and the curve moves in its last bits (measured with --mix sum)."""
     ppo_args = (data.obs, data.action, actor.log_prob(data.obs, data.action), data.learning_signal, nu, args.clip_coef)
     xq = q_term_states(buf, jax.random.split(key, args.pi_iters)[0], args)
     g_ppo, _ = eqx.filter_grad(ppo_loss, has_aux=True)(actor, *ppo_args)

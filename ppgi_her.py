@@ -664,52 +664,66 @@ def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_
     return (1 - nu) * ppo + b * q, aux | q_aux
 
 
+def mixed_update(opt, opt_state, params, g_ppo, g_q, nu, b):
+    """--mix update: each term of Eq. 36 its own Adam, their steps mixed by its weights. Adam's normalisation of the
+    summed gradient would give the larger term the step (on sparse rewards the unit-scale PPO noise), whatever nu
+    says; so nu = 0 is PPO's step exactly, nu = 1 the Q term's. Returns the step, the states, and the Q term's alone."""
+    u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
+    u_q, s_q = opt.update(g_q, opt_state[1], params)
+    # a term of weight 0 keeps its Adam state: nu annealed down from 1 starts PPO's Adam afresh, not from moments
+    # decayed by the hold's zero gradients (and a bias correction long gone)
+    keep = lambda w, new, old: jax.tree.map(lambda n, o: jnp.where(w > 0, n, o), new, old)
+    s_ppo, s_q = keep(1 - nu, s_ppo, opt_state[0]), keep(b, s_q, opt_state[1])
+    step = jax.tree.map(lambda u, v: (1 - nu) * u + b * v, u_ppo, u_q)
+    return step, (s_ppo, s_q), (jax.tree.map(lambda v: b * v, u_q), (opt_state[0], s_q))
+
+
 @eqx.filter_jit
 def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_goal, nu, b, args: Args):
-    """Alg. 2 lines 20-21: full-batch Adam steps, a fresh draw of M states from B per step (q_obs/q_goal are
-    [pi_iters, M, ...]). Early stop once approx. KL > target_kl (the original HER code's rule; only if nu < 1)."""
+    """Alg. 2 lines 20-21: pi_iters full-batch Adam steps on Eq. 36, a fresh draw of M states from B per step
+    (q_obs/q_goal are [pi_iters, M, ...]). Early stop once approx. KL > target_kl (the original HER code's rule;
+    only if nu < 1): --kl-stop both halts the whole update, --kl-stop ppo the PPO term, the Q term stepping on."""
     x = net_input(norm, data.obs, data.goal)
     # pi_theta_k is evaluated here with the normaliser of this update, so the first ratio is exactly 1.
     logp_old = lax.stop_gradient(actor.log_prob(x, data.action))
     params, static = eqx.partition(actor, eqx.is_array)
-    opt, grad = optax.adam(args.policy_lr), lambda f: eqx.filter_value_and_grad(f, has_aux=True)
-    weight = ppo_weight(logp_old, data.behaviour_logp)
+    opt, weight = optax.adam(args.policy_lr), ppo_weight(logp_old, data.behaviour_logp)
     ppo_args = (x, data.action, logp_old, data.learning_signal, nu, args.clip_coef, weight)
+
+    def grad(loss_fn):  # (loss, aux) and the gradient on the actor
+        def value_and_grad(*loss_args):
+            out, grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(*loss_args)
+            # Sec. 4.2's sigma is a constant: with --no-learn-std no gradient reaches it, so no Adam step moves it
+            return out, grads if args.learn_std else eqx.tree_at(lambda g: g.log_std, grads, replace_fn=jnp.zeros_like)
+
+        return value_and_grad
+
+    def summed(actor, xq, params, opt_state):  # --mix sum, Eq. 36 as written: one loss, one Adam
+        sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef, args.action_l2, weight)
+        (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
+        if args.kl_stop == "both":
+            return loss, aux, opt.update(grads, opt_state, params), None
+        _, g_q = grad(q_loss)(actor, critic, xq, args.action_l2)  # the step the Q term alone would take
+        u_q, s_q = opt.update(jax.tree.map(lambda g: b * g, g_q), opt_state, params)
+        # it reaches the mean only, but with --learn-std the shared Adam's momentum would carry log sigma on
+        u_q = eqx.tree_at(lambda u: u.log_std, u_q, replace_fn=jnp.zeros_like)
+        return loss, aux, opt.update(grads, opt_state, params), (u_q, s_q)
+
+    def mixed(actor, xq, params, opt_state):  # --mix update
+        (ppo, aux), g_ppo = grad(ppo_loss)(actor, *ppo_args)
+        (q, q_aux), g_q = grad(q_loss)(actor, critic, xq, args.action_l2)
+        updates, new_state, q_only = mixed_update(opt, opt_state, params, g_ppo, g_q, nu, b)
+        return (1 - nu) * ppo + b * q, aux | q_aux, (updates, new_state), q_only
+
+    update = summed if args.mix == "sum" else mixed
 
     def step(carry, qs):
         params, opt_state, stopped = carry
-        actor, xq = eqx.combine(params, static), net_input(norm, *qs)
-        if args.mix == "sum":  # Eq. 36 as written: one loss, one Adam
-            sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef, args.action_l2, weight)
-            (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
-            updates, new_opt_state = opt.update(grads, opt_state, params)
-            if args.kl_stop == "ppo":  # the step the Q term alone would take, once the KL stop has halted PPO's
-                _, g_q = grad(q_loss)(actor, critic, xq, args.action_l2)
-                q_only = opt.update(jax.tree.map(lambda g: b * g, g_q), opt_state, params)
-        else:  # each term its own Adam, their steps mixed by the weights of Eq. 36: Adam's normalisation of the
-            # summed gradient would give the larger term the step (on sparse rewards the unit-scale PPO noise),
-            # whatever nu says. nu = 0 is PPO's step exactly, nu = 1 the Q term's.
-            (ppo, aux), g_ppo = grad(ppo_loss)(actor, *ppo_args)
-            (q, q_aux), g_q = grad(q_loss)(actor, critic, xq, args.action_l2)
-            u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
-            u_q, s_q = opt.update(g_q, opt_state[1], params)
-            # a term of weight 0 leaves its Adam state as it was: nu annealed down from 1 starts PPO's Adam afresh,
-            # not from moments decayed by the zero gradients of the hold (and a bias correction long gone)
-            keep = lambda w, new, old: jax.tree.map(lambda n, o: jnp.where(w > 0, n, o), new, old)
-            s_ppo, s_q = keep(1 - nu, s_ppo, opt_state[0]), keep(b, s_q, opt_state[1])
-            updates, new_opt_state = jax.tree.map(lambda u, v: (1 - nu) * u + b * v, u_ppo, u_q), (s_ppo, s_q)
-            q_only = jax.tree.map(lambda v: b * v, u_q), (opt_state[0], s_q)  # the Q term's step alone
-            loss, aux = (1 - nu) * ppo + b * q, aux | q_aux
+        actor = eqx.combine(params, static)
+        loss, aux, (updates, new_state), q_only = update(actor, net_input(norm, *qs), params, opt_state)
         stopped = stopped | ((aux["approx_kl"] > args.target_kl) & (nu < 1))
-        mean_only = lambda u: eqx.tree_at(lambda u: u.log_std, u, replace_fn=jnp.zeros_like)
-        # Sec. 4.2's sigma is a constant: with --no-learn-std no step moves it
-        new = (eqx.apply_updates(params, updates if args.learn_std else mean_only(updates)), new_opt_state)
-        # the Q term moves the mean only (in --mix sum, Adam's momentum would carry log sigma on)
-        halted = (
-            (params, opt_state)
-            if args.kl_stop == "both"
-            else (eqx.apply_updates(params, mean_only(q_only[0])), q_only[1])
-        )
+        new = (eqx.apply_updates(params, updates), new_state)
+        halted = (params, opt_state) if args.kl_stop == "both" else (eqx.apply_updates(params, q_only[0]), q_only[1])
         params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), halted, new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
 
@@ -729,7 +743,8 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
 @eqx.filter_jit
 def grad_norms(actor, critic, norm, data: OnPolicyBatch, q_obs, q_goal, nu, args: Args):
     """Which term of Eq. 36 drives the policy: the norm of each term's gradient on the mean network at theta_k,
-    the Q term's on the policy phase's first draw of M states. A kernel of its own, out of policy_phase's way."""
+    the Q term's on the policy phase's first draw of M states. A kernel of its own: computed inside policy_phase,
+    they change how XLA compiles the phase's steps, and the curve moves in its last bits (measured with --mix sum)."""
     x = net_input(norm, data.obs, data.goal)
     logp = actor.log_prob(x, data.action)
     ppo_args = (x, data.action, logp, data.learning_signal, nu, args.clip_coef, ppo_weight(logp, data.behaviour_logp))
@@ -840,12 +855,11 @@ def train(args: Args, run):
 
         # Alg. 2 line 12: GAE on D with V_u (the original goals and rewards: no hindsight for PPO)
         adv, ret = advantages(L.value, norm, ep.obs, ep.goal, ep.reward, args.gamma, args.gae_lambda)
-        # Alg. 2 lines 13-19 without the control variate: l = A_hat, b = nu
+        # Alg. 2 lines 13-19 without the control variate: l = A_hat, b = nu (b stays an argument of policy_phase
+        # for the control variate's b = 1, Alg. 2 line 16, as in ppgi_cv.py)
         obs, goal, action = ep.obs[:, :-1].reshape(E * T, -1), np.repeat(ep.goal, T, 0), ep.action.reshape(E * T, -1)
         # --ppo-correction decoupled: b(a|s) of the behaviour policy that sampled D (before this cycle's updates)
-        logp_b = (
-            behaviour_logp(actor_k, norm_k, obs, goal, action, space, explore) if decoupled else None
-        )
+        logp_b = behaviour_logp(actor_k, norm_k, obs, goal, action, space, explore) if decoupled else None
         data = OnPolicyBatch(obs, goal, action, adv.T.reshape(-1), logp_b)
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states (and goals only) from B drawn by eta
         q = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, recent=args.eta == "recent")
