@@ -7,7 +7,7 @@ import os
 import re
 
 import pytest
-from conftest import NO_CACHE, assert_one_line_error, assert_refused_by_the_parser, assert_runs_copied_alone
+from conftest import NO_CACHE, assert_one_line_error, assert_refused_by_the_parser, assert_runs_copied_alone, run_script
 from conftest import TINY as CONFTEST_TINY
 
 TINY = CONFTEST_TINY["ppgi_her.py"][2:]  # the tiny run without its --env-id
@@ -169,28 +169,36 @@ def progress(cwd):
 
 
 # Each option reaches the kernels: switched off inside the script (a one-line defect such as `if args.clip_target:`
-# made `if False:`, `action_l2` not passed to q_loss, `future_p` fixed, `strong_exploration` not passed to
-# make_policy, the normaliser's update skipped), the run with it would equal the run without it. --mix is
-# tests/test_mix.py's.
+# made `if False:`, `action_l2` not passed to q_loss, `future_p` fixed, `explore` not passed to make_policy or fixed
+# at App. A.5's (0.2, 0.6), the normaliser's update skipped), the run with it would equal the run without it. --mix
+# is tests/test_mix.py's.
 FLIPPED = [  # (flag, a column the option changes in the first rows)
     (["--no-clip-target"], "losses/q_target_mean"),
     (["--action-l2", "0"], "losses/policy_loss"),
     (["--no-her"], "losses/q_target_mean"),
     (["--no-strong-exploration"], "losses/qf_loss"),
+    (["--random-eps", "0.3"], "losses/qf_loss"),
+    (["--noise-eps", "0.2"], "losses/qf_loss"),
     (["--no-normalise"], "losses/qf_loss"),
     (["--ppo-correction", "decoupled"], "losses/approx_kl"),
 ]
 
 
-def test_each_option_changes_the_run(run, tmp_path):
-    base_dir = tmp_path / "base"
-    base_dir.mkdir()  # the defaults: every option below on
-    assert run("ppgi_her.py", "--env-id", "FetchPush-v4", *TINY, cwd=base_dir).returncode == 0
-    base = progress(base_dir)
-    assert all(float(r["losses/q_target_mean"]) <= 0 for r in base)  # the default clips targets to [-1/(1-g), 0]
-    for flags, column in FLIPPED:
-        cwd = tmp_path / flags[0].strip("-")
-        cwd.mkdir()
-        p = run("ppgi_her.py", "--env-id", "FetchPush-v4", *TINY, *flags, cwd=cwd)
-        assert p.returncode == 0, p.stderr
-        assert [r[column] for r in progress(cwd)] != [r[column] for r in base], flags
+@pytest.fixture(scope="module")
+def defaults_run(tmp_path_factory):
+    """The tiny run at the defaults, every option below on: the run each flipped one is compared with."""
+    cwd = tmp_path_factory.mktemp("defaults")
+    p = run_script("ppgi_her.py", ["--env-id", "FetchPush-v4", *TINY], cwd)
+    assert p.returncode == 0, p.stderr
+    return progress(cwd)
+
+
+def test_the_defaults_clip_targets_to_the_returns_range(defaults_run):
+    assert all(float(r["losses/q_target_mean"]) <= 0 for r in defaults_run)  # [-1/(1-gamma), 0]
+
+
+@pytest.mark.parametrize("flags,column", FLIPPED, ids=[" ".join(f) for f, _ in FLIPPED])
+def test_each_option_changes_the_run(run, tmp_path, defaults_run, flags, column):
+    p = run("ppgi_her.py", "--env-id", "FetchPush-v4", *TINY, *flags)
+    assert p.returncode == 0, p.stderr
+    assert [r[column] for r in progress(tmp_path)] != [r[column] for r in defaults_run], flags

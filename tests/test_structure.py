@@ -78,3 +78,15 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
     helps = {p.arg_name: p.description for p in docstring_parser.parse_from_object(module.Args).params}
     assert set(helps) == {f.name for f in module.fields(module.Args)}  # a docstring under every field
     assert not [k for k, v in helps.items() if "\n" in v]  # the None defaults: test_readme.py's --help test
+
+
+# Lines above each fence, counted at the commit that named policy_phase's variants (2026-12-20). They were 634 / 669
+# / 765 when the lighter read was asked for; since then the review moved 37 lines of each script above the fence
+# (UsageError, NOTICES, SIGNALS, VIDEO_SIZE, Resumable, make_vector_env) and the hard-task work added its flags.
+# A change that adds lines to the algorithm takes as many out, or raises the ceiling in the same commit, saying why.
+CEILINGS = {"ppgi.py": 699, "ppgi_cv.py": 732, "ppgi_her.py": 908}
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_the_algorithm_above_the_fence_does_not_grow(script):
+    assert len(parts(script)[0].splitlines()) <= CEILINGS[script]
