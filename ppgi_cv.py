@@ -128,6 +128,10 @@ class Args:
     """hidden units per layer of the off-policy critic Q_w (the thesis 100; DDPG+HER 256, TQC 512)"""
     critic_depth: int = 2
     """hidden layers of Q_w (the thesis 2; DDPG+HER and TQC 3)"""
+    policy_width: int = 64
+    """hidden units per layer of the policy's tanh mean network (the thesis 64; DDPG+HER 256, TQC 512)"""
+    policy_depth: int = 2
+    """hidden layers of the policy's mean network (the thesis 2; DDPG+HER and TQC 3)"""
     n_eval_episodes: int = 10
     """evaluation episodes with the deterministic mean action, at the end and every eval-every epochs"""
     eval_every: int = 10
@@ -148,7 +152,7 @@ class UsageError(Exception): ...  # bad input: one line on stderr and exit code 
 # Range tables (checked first), and the update round of Alg. 2
 POSITIVE = """total_timesteps steps_per_epoch buffer_size critic_iters batch_size policy_batch_size pi_iters v_iters
     n_eval_episodes nu_step_every num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
-    critic_width critic_depth cv_samples""".split()
+    critic_width critic_depth policy_width policy_depth cv_samples""".split()
 NON_NEGATIVE, FRACTIONS = ["eval_every", "checkpoint_every"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
 ROUND = "epoch"
 steps_per_round = lambda args: args.steps_per_epoch
@@ -240,13 +244,13 @@ def make_vector_env(env_id, num_envs, seed, autoreset_mode, render=False):
 
 # ---------------------------------------------------------------- networks
 class Actor(eqx.Module):
-    """Gaussian policy: 64x64 tanh mean network and a state-independent trainable log-std."""
+    """Gaussian policy: a tanh mean network, 64x64 by default (the thesis), and a state-independent log-std."""
 
     mean: eqx.nn.MLP
     log_std: jax.Array
 
-    def __init__(self, in_dim, act_dim, std, key):
-        self.mean = eqx.nn.MLP(in_dim, act_dim, 64, 2, activation=jax.nn.tanh, key=key)
+    def __init__(self, in_dim, act_dim, std, key, width=64, depth=2):
+        self.mean = eqx.nn.MLP(in_dim, act_dim, width, depth, activation=jax.nn.tanh, key=key)
         self.log_std = jnp.full(act_dim, math.log(std), jnp.float32)
 
     def __call__(self, x):
@@ -281,9 +285,10 @@ class Value(eqx.Module):
         return jax.vmap(self.net)(x)
 
 
-def build_models(obs_dim, act_dim, policy_std, key, critic_size=(100, 2)):
+def build_models(obs_dim, act_dim, policy_std, key, critic_size=(100, 2), policy_size=(64, 2)):
     ka, kc, kv = jax.random.split(key, 3)
-    return Actor(obs_dim, act_dim, policy_std, ka), Critic(obs_dim, act_dim, kc, *critic_size), Value(obs_dim, kv)
+    actor = Actor(obs_dim, act_dim, policy_std, ka, *policy_size)
+    return actor, Critic(obs_dim, act_dim, kc, *critic_size), Value(obs_dim, kv)
 
 
 # ---------------------------------------------------------------- rollouts (Alg. 2 line 8) and evaluation
@@ -360,8 +365,8 @@ def model_like(env_id, config):
     """What --save-model writes: policy and critic, shaped for env_id (to load a saved model into)."""
     with make_env(env_id)() as env:
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    size = config.get("critic_width", 100), config.get("critic_depth", 2)  # older configs: the thesis' 100x100
-    return build_models(obs_dim, act_dim, 1.0, jax.random.PRNGKey(0), size)[:2]
+    size = lambda net, w, d: (config.get(f"{net}_width", w), config.get(f"{net}_depth", d))  # older: the thesis'
+    return build_models(obs_dim, act_dim, 1.0, jax.random.PRNGKey(0), size("critic", 100, 2), size("policy", 64, 2))[:2]
 
 
 def evaluate_model(env_id, model, seed, n_episodes):
@@ -649,9 +654,8 @@ def train(args: Args, run):
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     rng = np.random.default_rng(args.seed)
     key, model_key = jax.random.split(jax.random.PRNGKey(args.seed))
-    actor, critic, value = build_models(
-        obs_dim, act_dim, args.policy_std, model_key, (args.critic_width, args.critic_depth)
-    )
+    sizes = (args.critic_width, args.critic_depth), (args.policy_width, args.policy_depth)
+    actor, critic, value = build_models(obs_dim, act_dim, args.policy_std, model_key, *sizes)
     init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # the kernels' Adam states
     actor_opt = init(args.policy_lr, actor) if args.mix == "sum" else (init(args.policy_lr, actor),) * 2  # a term each
     opts = actor_opt, init(args.critic_lr, critic), init(args.vf_lr, value)

@@ -146,6 +146,10 @@ class Args:
     """hidden units per layer of the off-policy critic Q_w (the thesis 100; DDPG+HER 256, TQC 512)"""
     critic_depth: int = 2
     """hidden layers of Q_w (the thesis 2; DDPG+HER and TQC 3)"""
+    policy_width: int = 64
+    """hidden units per layer of the policy's tanh mean network (the thesis 64; DDPG+HER 256, TQC 512)"""
+    policy_depth: int = 2
+    """hidden layers of the policy's mean network (the thesis 2; DDPG+HER and TQC 3)"""
     learn_std: bool = False
     """train log sigma with the PPO term (the original HER code); off: Sec. 4.2's constant sigma"""
     ppo_correction: Literal["none", "decoupled"] = "none"
@@ -172,7 +176,7 @@ class UsageError(Exception): ...  # bad input: one line on stderr and exit code 
 # Range tables (checked first), and the update round of Alg. 2
 POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every
     cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
-    critic_width critic_depth""".split()
+    critic_width critic_depth policy_width policy_depth""".split()
 NON_NEGATIVE, FRACTIONS = (
     ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs", "noise_eps"],
     ["nu", "nu_end", "gamma", "gae_lambda", "polyak", "random_eps"],
@@ -280,13 +284,13 @@ def env_dims(space):
 
 # ---------------------------------------------------------------- networks (UVFA inputs, Sec. 2.12.2)
 class Actor(eqx.Module):
-    """Gaussian policy: 64x64 tanh mean network and a state-independent trainable log-std."""
+    """Gaussian policy: a tanh mean network, 64x64 by default (the thesis), and a state-independent log-std."""
 
     mean: eqx.nn.MLP
     log_std: jax.Array
 
-    def __init__(self, in_dim, act_dim, std, key):
-        self.mean = eqx.nn.MLP(in_dim, act_dim, 64, 2, activation=jax.nn.tanh, key=key)
+    def __init__(self, in_dim, act_dim, std, key, width=64, depth=2):
+        self.mean = eqx.nn.MLP(in_dim, act_dim, width, depth, activation=jax.nn.tanh, key=key)
         self.log_std = jnp.full(act_dim, math.log(std), jnp.float32)
 
     def __call__(self, x):
@@ -321,10 +325,11 @@ class Value(eqx.Module):
         return jax.vmap(self.net)(x)
 
 
-def build_models(obs_dim, goal_dim, act_dim, policy_std, key, critic_size=(100, 2)):
+def build_models(obs_dim, goal_dim, act_dim, policy_std, key, critic_size=(100, 2), policy_size=(64, 2)):
     ka, kc, kv = jax.random.split(key, 3)
     in_dim = obs_dim + goal_dim
-    return Actor(in_dim, act_dim, policy_std, ka), Critic(in_dim, act_dim, kc, *critic_size), Value(in_dim, kv)
+    actor = Actor(in_dim, act_dim, policy_std, ka, *policy_size)
+    return actor, Critic(in_dim, act_dim, kc, *critic_size), Value(in_dim, kv)
 
 
 # ---------------------------------------------------------------- normaliser (Appendix A.4)
@@ -472,8 +477,9 @@ def model_like(env_id, config):
     """What --save-model writes, policy, critic and normaliser, shaped for env_id: a saved model loads into it."""
     env = make_env(env_id)()
     (obs_dim, goal_dim), act_dim = env_dims(env.observation_space), env.action_space.shape[0]
-    size = config.get("critic_width", 100), config.get("critic_depth", 2)  # older configs: the thesis' 100x100
-    actor, critic, _ = build_models(obs_dim, goal_dim, act_dim, 1.0, jax.random.PRNGKey(0), size)
+    size = lambda net, w, d: (config.get(f"{net}_width", w), config.get(f"{net}_depth", d))  # older: the thesis'
+    sizes = size("critic", 100, 2), size("policy", 64, 2)
+    actor, critic, _ = build_models(obs_dim, goal_dim, act_dim, 1.0, jax.random.PRNGKey(0), *sizes)
     return actor, critic, RunningStats.init(obs_dim), RunningStats.init(goal_dim)
 
 
@@ -809,8 +815,9 @@ def train(args: Args, run):
     eval_env.reset(seed=args.seed + 10_000)
     compute_reward = make_env(args.env_id)().unwrapped.compute_reward  # vectorised over a batch
     (obs_dim, goal_dim), act_dim = env_dims(envs.single_observation_space), envs.single_action_space.shape[0]
-    size, key = (args.critic_width, args.critic_depth), jax.random.PRNGKey(args.seed)
-    actor, critic, value = build_models(obs_dim, goal_dim, act_dim, args.policy_std, key, size)
+    sizes = (args.critic_width, args.critic_depth), (args.policy_width, args.policy_depth)
+    key = jax.random.PRNGKey(args.seed)
+    actor, critic, value = build_models(obs_dim, goal_dim, act_dim, args.policy_std, key, *sizes)
     init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # the kernels' Adam states
     actor_opt = init(args.policy_lr, actor) if args.mix == "sum" else (init(args.policy_lr, actor),) * 2  # a term each
     opts = actor_opt, init(args.critic_lr, critic), init(args.vf_lr, value)

@@ -257,6 +257,23 @@ print(all(np.array_equal(a, b) for a, b in zip(leaves, final)), any((a != b).any
     assert a.stdout.split()[-2:] == ["True", "True"], a.stdout  # the final checkpoint's actor, moved from the start
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_network_sizes_reach_the_run_and_the_saved_model(run, tmp_path, script):
+    """--critic-width/--critic-depth/--policy-width/--policy-depth shape the networks that train, and
+    --eval-model rebuilds those shapes from config.json. Defects it fails on: a size flag not passed to
+    build_models in train() (the checkpoint's shapes are the defaults'), or model_like reading the defaults."""
+    sizes = ["--critic-width", "24", "--critic-depth", "3", "--policy-width", "16", "--policy-depth", "1"]
+    p = run(script, *TINY[script], "--save-model", "--n-eval-episodes", "1", *sizes)
+    assert p.returncode == 0, p.stderr
+    run_dir = only_run(tmp_path)
+    arrays = pickle.load(open(os.path.join(run_dir, "checkpoint.ckpt"), "rb"))["arrays"]
+    shapes = [tuple(a.shape) for a in arrays]
+    assert any(len(s) == 2 and s[0] == 16 for s in shapes)  # the policy's one hidden layer of 16
+    assert (24, 24) in shapes  # a middle layer of the critic
+    p = run(script, "--eval-model", os.path.join(run_dir, "model.eqx"), "--n-eval-episodes", "1")
+    assert p.returncode == 0, p.stderr
+
+
 @pytest.mark.parametrize("script", ["ppgi_her.py", "ppgi.py"])
 def test_capture_video_writes_an_mp4_per_evaluation_headless(run, tmp_path, script):
     p = run(script, *TINY[script], "--capture-video")

@@ -83,8 +83,9 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # Lines above each fence, counted at the commit that named policy_phase's variants (2026-12-20). They were 634 / 669
 # / 765 when the lighter read was asked for; since then the review moved 37 lines of each script above the fence
 # (UsageError, NOTICES, SIGNALS, VIDEO_SIZE, Resumable, make_vector_env) and the hard-task work added its flags.
-# A change that adds lines to the algorithm takes as many out, or raises the ceiling in the same commit, saying why.
-CEILINGS = {"ppgi.py": 699, "ppgi_cv.py": 732, "ppgi_her.py": 908}
+# A change that adds lines to the algorithm takes as many out, or raises the ceiling in the same commit, saying why:
+# +4 / +4 / +7 for --policy-width/--policy-depth (the policy's size, a lever for FetchPickAndPlace).
+CEILINGS = {"ppgi.py": 703, "ppgi_cv.py": 736, "ppgi_her.py": 915}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
