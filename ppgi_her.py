@@ -159,9 +159,9 @@ class Args:
     strong_exploration: bool = True
     """Appendix A.5: with probability --random-eps a uniform random action, else a Gaussian sample, std --noise-eps"""
     random_eps: float = 0.2
-    """App. A.5's uniform share (0.2; HER's baselines code and DDPG + HER: 0.3)"""
+    """with --strong-exploration: App. A.5's uniform share (0.2; HER's baselines code and DDPG + HER: 0.3)"""
     noise_eps: float = 0.6
-    """App. A.5's Gaussian std about mu, in action units (0.6; HER's baselines code and DDPG + HER: 0.2)"""
+    """with --strong-exploration: App. A.5's Gaussian std about mu (0.6; HER's baselines and DDPG + HER: 0.2)"""
     n_eval_episodes: int = 50
     """evaluation episodes with the deterministic mean action, every epoch and at the end (thesis: 10)"""
 
@@ -176,9 +176,9 @@ class UsageError(Exception): ...  # bad input: one line on stderr and exit code 
 # Range tables (checked first), and the update round of Alg. 2
 POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every
     cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
-    critic_width critic_depth policy_width policy_depth""".split()
+    critic_width critic_depth policy_width policy_depth noise_eps""".split()
 NON_NEGATIVE, FRACTIONS = (
-    ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs", "noise_eps"],
+    ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs"],
     ["nu", "nu_end", "gamma", "gae_lambda", "polyak", "random_eps"],
 )
 ROUND = "cycle"
@@ -454,7 +454,7 @@ def behaviour_logp(actor, norm, obs, goal, a, act_space, explore):
         return log_gauss
     low, high, p = act_space.low, act_space.high, explore[0]
     log_uniform = np.where(np.all((a >= low) & (a <= high), -1), -np.sum(np.log(high - low)), -np.inf)
-    return np.logaddexp(math.log(1 - p) + log_gauss, math.log(p) + log_uniform) if p > 0 else log_gauss
+    return np.logaddexp.reduce([math.log(w) + logp for w, logp in [(1 - p, log_gauss), (p, log_uniform)] if w > 0])
 
 
 def lifted(ep: Episodes):

@@ -127,6 +127,8 @@ BAD_INPUTS = [
     (["--policy-std", "0"], "--policy-std must be positive"),
     (["--her-k", "-1"], "--her-k must be >= 0"),
     (["--action-l2", "-1"], "--action-l2 must be >= 0, got -1.0"),
+    (["--noise-eps", "0"], "--noise-eps must be positive"),
+    (["--random-eps", "1.5"], "--random-eps must be in [0, 1]"),
     (["--eval-model", "missing/model.eqx"], "no saved model at missing/model.eqx"),
     (["--gamma", "1", "--clip-target"], "--clip-target needs --gamma below 1"),
 ]

@@ -339,12 +339,13 @@ def test_nu_annealing_at_the_defaults_ends_within_the_budget():
     assert (own.nu_hold_epochs, own.nu_step_every) == (3, 2)  # given flags win
 
 
-@pytest.mark.parametrize("explore", [(0.2, 0.6), (0.3, 0.2), None])
+@pytest.mark.parametrize("explore", [(0.2, 0.6), (0.3, 0.5), (1.0, 0.6), None])
 def test_behaviour_logp_is_the_density_make_policy_samples_from(explore):
-    """The importance weights pi_theta_k / b of actions that make_policy sampled average 1 (E_b[pi/b] = 1) only if
-    b is the density it samples from: App. A.5's mixture (uniform on the box with probability random_eps, else
-    N(mu, noise_eps^2)) or N(mu, sigma^2). Defects it fails on: the uniform part, noise_eps or random_eps left out of
-    b, or fixed at App. A.5's 0.2 / 0.6 in either function."""
+    """b is the density make_policy samples from: App. A.5's mixture, uniform on the box with probability random_eps
+    and else N(mu, noise_eps^2), or N(mu, sigma^2) itself. Checked three ways: the sampler's uniform share (on a wide
+    box, where uniform draws lie far from mu), b against the mixture's closed form, and E_b[pi_theta_k / b] = 1 at
+    the sampled actions (where pi's support lies within b's). Defects it fails on: the uniform part, noise_eps or
+    random_eps left out of b, or fixed at App. A.5's 0.2 / 0.6 in either function."""
     actor, *_ = setup_loss(6)
     box = gym.spaces.Box(-1.0, 1.0, (AD,), np.float32)
     norm = (H.RunningStats.init(OD).params(), H.RunningStats.init(GD).params())
@@ -352,14 +353,19 @@ def test_behaviour_logp_is_the_density_make_policy_samples_from(explore):
     a = H.make_policy(actor, norm, np.random.default_rng(0), box, explore)(obs, goal)
     logp_b = H.behaviour_logp(actor, norm, obs, goal, a, box, explore)
     logp_k = np.asarray(actor.log_prob(H.net_input(norm, obs, goal), a))  # pi_theta_k = N(mu, sigma^2), sigma 0.4
-    assert abs(np.exp(logp_k - logp_b).mean() - 1) < 0.03
     if explore is None:  # b is pi_theta_k itself: weight 1
         np.testing.assert_allclose(logp_b, logp_k, rtol=1e-4, atol=1e-4)
-    else:  # on a box of +-100 the uniform draws lie far from mu: their share is random_eps, the rest within 5 stds
-        wide = gym.spaces.Box(-100.0, 100.0, (AD,), np.float32)
-        a = H.make_policy(actor, norm, np.random.default_rng(1), wide, explore)(obs, goal)
-        mu = np.asarray(jax.vmap(actor.mean)(H.net_input(norm, obs, goal)))
-        assert abs((np.abs(a - mu).max(-1) > 5 * explore[1]).mean() - explore[0]) < 0.015
+        return
+    p, std = explore
+    if p < 1:
+        assert abs(np.exp(logp_k - logp_b).mean() - 1) < 0.03
+    mu = np.asarray(jax.vmap(actor.mean)(H.net_input(norm, obs, goal)), np.float64)
+    gauss = np.prod(np.exp(-0.5 * ((a - mu) / std) ** 2) / (std * np.sqrt(2 * np.pi)), -1)
+    uniform = np.all(np.abs(a) <= 1, -1) / 2.0**AD  # the box [-1, 1]^AD
+    np.testing.assert_allclose(logp_b, np.log((1 - p) * gauss + p * uniform), rtol=1e-4, atol=1e-4)
+    wide = gym.spaces.Box(-100.0, 100.0, (AD,), np.float32)
+    a = H.make_policy(actor, norm, np.random.default_rng(1), wide, explore)(obs, goal)
+    assert abs((np.abs(a - mu).max(-1) > 5 * std).mean() - p) < 0.015  # the rest lie within 5 stds of mu
 
 
 def test_lifted_counts_the_episodes_whose_object_rose_5_cm():

@@ -268,8 +268,8 @@ def test_network_sizes_reach_the_run_and_the_saved_model(run, tmp_path, script):
     run_dir = only_run(tmp_path)
     arrays = pickle.load(open(os.path.join(run_dir, "checkpoint.ckpt"), "rb"))["arrays"]
     shapes = [tuple(a.shape) for a in arrays]
-    assert any(len(s) == 2 and s[0] == 16 for s in shapes)  # the policy's one hidden layer of 16
-    assert (24, 24) in shapes  # a middle layer of the critic
+    assert any(len(s) == 2 and s[0] == 16 for s in shapes) and (16, 16) not in shapes  # one hidden layer of 16
+    assert shapes.count((24, 24)) == 8  # the critic's two middle layers, in it, its target and its Adam's moments
     p = run(script, "--eval-model", os.path.join(run_dir, "model.eqx"), "--n-eval-episodes", "1")
     assert p.returncode == 0, p.stderr
 
