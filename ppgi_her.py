@@ -695,12 +695,13 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     params, static = eqx.partition(actor, eqx.is_array)
     opt, weight = optax.adam(args.policy_lr), ppo_weight(logp_old, data.behaviour_logp)
     ppo_args = (x, data.action, logp_old, data.learning_signal, nu, args.clip_coef, weight)
+    no_std = lambda tree: eqx.tree_at(lambda t: t.log_std, tree, replace_fn=jnp.zeros_like)  # log sigma's entry 0
 
     def grad(loss_fn):  # (loss, aux) and the gradient on the actor
         def value_and_grad(*loss_args):
             out, grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(*loss_args)
             # Sec. 4.2's sigma is a constant: with --no-learn-std no gradient reaches it, so no Adam step moves it
-            return out, grads if args.learn_std else eqx.tree_at(lambda g: g.log_std, grads, replace_fn=jnp.zeros_like)
+            return out, grads if args.learn_std else no_std(grads)
 
         return value_and_grad
 
@@ -712,8 +713,7 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
         _, g_q = grad(q_loss)(actor, critic, xq, args.action_l2)  # the step the Q term alone would take
         u_q, s_q = opt.update(jax.tree.map(lambda g: b * g, g_q), opt_state, params)
         # it reaches the mean only, but with --learn-std the shared Adam's momentum would carry log sigma on
-        u_q = eqx.tree_at(lambda u: u.log_std, u_q, replace_fn=jnp.zeros_like)
-        return loss, aux, opt.update(grads, opt_state, params), (u_q, s_q)
+        return loss, aux, opt.update(grads, opt_state, params), (no_std(u_q), s_q)
 
     def mixed(actor, xq, params, opt_state):  # --mix update
         (ppo, aux), g_ppo = grad(ppo_loss)(actor, *ppo_args)
