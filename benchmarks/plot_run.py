@@ -8,12 +8,12 @@ the policy steps taken before the KL stop.
 """
 
 import argparse
-import csv
 import os
 import shutil
 import sys
 
 import matplotlib
+from runs_csv import read_progress
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -31,8 +31,7 @@ def main(argv=None):
     p.add_argument("--title", default=None)
     a = p.parse_args(argv)
     try:
-        with open(a.progress, newline="") as f:
-            rows = list(csv.DictReader(f))
+        rows = read_progress(a.progress)
     except OSError as e:
         print(f"plot_run.py: error: cannot read {a.progress}: {e.strerror}", file=sys.stderr)
         return 2

@@ -9,7 +9,6 @@ a machine that slows down or speeds up over the measurement weighs on both alike
 """
 
 import argparse
-import csv
 import glob
 import os
 import subprocess
@@ -17,6 +16,7 @@ import sys
 import tempfile
 
 import numpy as np
+from runs_csv import read_progress
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PHASES = ("rollout", "critic", "policy", "value")
@@ -29,8 +29,7 @@ def run(script, argv, folder):
     if p.returncode:
         sys.exit(f"{script} failed: {(p.stderr.strip().splitlines() or ['?'])[-1]}")
     (path,) = glob.glob(os.path.join(folder, "runs", "*", "progress.csv"))
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+    return read_progress(path)
 
 
 def summary(rows):
