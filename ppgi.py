@@ -207,13 +207,14 @@ class Resumable(gym.Wrapper):
     """An env whose whole state (MjData, time-limit counter, RNG) reads and writes as `state`: resumed bit for bit."""
 
     @property
-    def state(self):
+    def state(self):  # MjData as its pickle: an unpickled MjData leaks a copy of its MjModel; only a resume loads one
         u, elapsed = self.env.unwrapped, self.env.get_wrapper_attr("_elapsed_steps")
-        return dict(data=u.data, elapsed=elapsed, rng=u.np_random.bit_generator.state)
+        return dict(data=pickle.dumps(u.data), elapsed=elapsed, rng=u.np_random.bit_generator.state)
 
     @state.setter
     def state(self, s):
-        mujoco.mj_copyData(self.env.unwrapped.data, self.env.unwrapped.model, s["data"])
+        data = s["data"] if isinstance(s["data"], mujoco.MjData) else pickle.loads(s["data"])  # older: an MjData
+        mujoco.mj_copyData(self.env.unwrapped.data, self.env.unwrapped.model, data)
         self.env.set_wrapper_attr("_elapsed_steps", s["elapsed"])
         self.env.unwrapped.np_random.bit_generator.state = s["rng"]
 

@@ -1,10 +1,13 @@
 """Unit tests of ppgi.py and ppgi_cv.py: the interpolated gradient, the control variate, eta sampling,
 terminal handling in the Q target, GAE and the rollout."""
 
+import pickle
+
 import equinox as eqx
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -332,3 +335,23 @@ def test_her_host_policy_normalises_like_the_kernels():
     np.testing.assert_allclose(
         policy(obs, goal), np.asarray(actor(ppgi_her.net_input(norm, obs, goal))), rtol=1e-5, atol=1e-5
     )
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_an_env_state_crosses_processes_without_an_unpickled_mjdata_and_restores_the_same_steps(module):
+    """A checkpoint reads each env process's state through a pipe every epoch; an MjData unpickled there would leak
+    a copy of its MjModel each time (about 0.7 MB for HalfCheetah). Restored into another env, it steps the same."""
+    env, twin = module.make_env("HalfCheetah-v5")(), module.make_env("HalfCheetah-v5")()
+    env.reset(seed=3), twin.reset(seed=4)
+    actions = np.random.default_rng(0).uniform(-1, 1, (6, 6))
+    for a in actions[:3]:
+        env.step(a)
+    received = pickle.loads(pickle.dumps(env.state))  # what the main process gets from get_attr("state")
+    assert not any(isinstance(v, mujoco.MjData) for v in received.values())
+    twin.state = received
+    older = module.make_env("HalfCheetah-v5")()  # a checkpoint of an older version holds the MjData itself
+    older.reset(seed=5)
+    older.state = received | dict(data=pickle.loads(received["data"]))
+    for a in actions[3:]:
+        obs = env.step(a)[0]
+        assert np.array_equal(obs, twin.step(a)[0]) and np.array_equal(obs, older.step(a)[0])
