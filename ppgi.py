@@ -95,7 +95,7 @@ class Args:
     buffer_size: int = 1_000_000
     """replay buffer capacity in transitions"""
     critic_iters: int = 1000
-    """critic minibatch steps per epoch: the thesis' 4000 split over 4 MPI workers, gradients averaged (App. A.3)"""
+    """critic minibatch steps per epoch: App. A.3's 4000 over its 4 MPI workers (the original code divides them)"""
     batch_size: int = 256
     """off-policy batch N of each critic step: 4 workers x 64, the single-learner equivalent of those runs"""
     policy_batch_size: int = 4000
@@ -120,7 +120,7 @@ class Args:
     v_iters: int = 80
     """full-batch V steps per epoch (thesis A.3)"""
     policy_std: float = math.exp(-0.5)
-    """initial std of the Gaussian policy (the original MuJoCo code's log-std -0.5)"""
+    """initial std (the original code's log-std -0.5), trained by the PPO term as there; Sec. 4.2 keeps it constant"""
     critic_width: int = 100
     """hidden units per layer of the off-policy critic Q_w (the thesis 100; DDPG+HER 256, TQC 512)"""
     critic_depth: int = 2
@@ -480,7 +480,7 @@ def ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef):
     """Eq. 36's first term as a loss, -PPO-clip(l), and its diagnostics."""
     logp = actor.log_prob(x, a)
     # nu = 1 has no PPO term: its log-ratio is masked, else exp overflows and 0 * inf is NaN in every gradient.
-    # The clamp keeps exp finite for nu < 1 too; ratios past e^20 carry no gradient through PPO's clip anyway.
+    # The clamp keeps exp finite for nu < 1 too; a ratio past e^+-20 loses its gradient (far past any KL-stopped step).
     ratio = jnp.exp(jnp.clip(jnp.where(nu < 1, logp - logp_old, 0.0), -20.0, 20.0))
     clipped = jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef)
     ppo = jnp.mean(jnp.minimum(ratio * learning_signal, clipped * learning_signal))

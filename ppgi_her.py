@@ -646,7 +646,7 @@ def ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef, weight=1.0):
     """Eq. 36's first term as a loss, -PPO-clip(l), and its diagnostics; `weight` per sample (ppo_weight)."""
     logp = actor.log_prob(x, a)
     # nu = 1 has no PPO term: its log-ratio is masked, else exp overflows and 0 * inf is NaN in every gradient.
-    # The clamp keeps exp finite for nu < 1 too; ratios past e^20 carry no gradient through PPO's clip anyway.
+    # The clamp keeps exp finite for nu < 1 too; a ratio past e^+-20 loses its gradient (far past any KL-stopped step).
     ratio = jnp.exp(jnp.clip(jnp.where(nu < 1, logp - logp_old, 0.0), -20.0, 20.0))
     clipped = jnp.clip(ratio, 1 - clip_coef, 1 + clip_coef)
     ppo = jnp.mean(weight * jnp.minimum(ratio * learning_signal, clipped * learning_signal))
