@@ -135,7 +135,7 @@ class Args:
     """early-stop the policy steps once approx. KL > target-kl (the original HER code's rule; only if nu < 1)"""
     kl_stop: Literal["both", "ppo"] = "both"
     # `ppo` (not in the thesis; Alg. 2 line 21 has no KL stop): the Q term takes every one of the pi_iters steps
-    """what the KL stop halts: `both` terms of Eq. 36 (the original HER code), or the `ppo` term only"""
+    """what the KL stop halts: `both` terms of Eq. 36 (the original HER code), or the `ppo` term only (--mix update)"""
     vf_lr: float = 1e-3
     """Adam learning rate of the on-policy critic V_u"""
     v_iters: int = 40
@@ -207,6 +207,7 @@ def resolve_args(args: Args) -> Args:
     total = args.total_timesteps or total
     for bad, msg in [
         (args.clip_target and args.gamma >= 1, "--clip-target needs --gamma below 1"),
+        (args.kl_stop == "ppo" and args.mix == "sum", "--kl-stop ppo needs --mix update: an Adam per term"),
         (E % num_envs, f"--episodes-per-cycle ({E}) must be a multiple of --num-envs ({num_envs})"),
         (total < E * T, f"--total-timesteps {total} is below one cycle ({E * T} steps)"),
         (args.buffer_size < E * T, f"--buffer-size {args.buffer_size} must hold one cycle ({E * T} transitions)"),
@@ -537,7 +538,8 @@ def sample_indices(buf: EpisodeBuffer, rng, n, recent=False):
     capacity, T = buf.rewards.shape
     if not recent:
         return rng.integers(0, buf.size, n), rng.integers(0, T, n)
-    flat = np.maximum(buf.n_added * T - n + np.arange(n), (buf.n_added - buf.size) * T)  # never older than held
+    held = buf.size * T  # while B holds fewer than n, all it holds, each as often (within one) as the others
+    flat = buf.n_added * T - held + (np.arange(n) + max(0, held - n)) % held
     return (flat // T) % capacity, flat % T
 
 
@@ -695,25 +697,19 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     params, static = eqx.partition(actor, eqx.is_array)
     opt, weight = optax.adam(args.policy_lr), ppo_weight(logp_old, data.behaviour_logp)
     ppo_args = (x, data.action, logp_old, data.learning_signal, nu, args.clip_coef, weight)
-    no_std = lambda tree: eqx.tree_at(lambda t: t.log_std, tree, replace_fn=jnp.zeros_like)  # log sigma's entry 0
 
     def grad(loss_fn):  # (loss, aux) and the gradient on the actor
         def value_and_grad(*loss_args):
             out, grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(*loss_args)
             # Sec. 4.2's sigma is a constant: with --no-learn-std no gradient reaches it, so no Adam step moves it
-            return out, grads if args.learn_std else no_std(grads)
+            return out, grads if args.learn_std else eqx.tree_at(lambda t: t.log_std, grads, replace_fn=jnp.zeros_like)
 
         return value_and_grad
 
     def summed(actor, xq, params, opt_state):  # --mix sum, Eq. 36 as written: one loss, one Adam
         sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef, args.action_l2, weight)
         (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
-        if args.kl_stop == "both":
-            return loss, aux, opt.update(grads, opt_state, params), None
-        _, g_q = grad(q_loss)(actor, critic, xq, args.action_l2)  # the step the Q term alone would take
-        u_q, s_q = opt.update(jax.tree.map(lambda g: b * g, g_q), opt_state, params)
-        # it reaches the mean only, but with --learn-std the shared Adam's momentum would carry log sigma on
-        return loss, aux, opt.update(grads, opt_state, params), (no_std(u_q), s_q)
+        return loss, aux, opt.update(grads, opt_state, params), None  # --kl-stop both only (resolve_args)
 
     def mixed(actor, xq, params, opt_state):  # --mix update
         (ppo, aux), g_ppo = grad(ppo_loss)(actor, *ppo_args)

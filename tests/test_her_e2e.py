@@ -131,6 +131,8 @@ BAD_INPUTS = [
     (["--random-eps", "1.5"], "--random-eps must be in [0, 1]"),
     (["--eval-model", "missing/model.eqx"], "no saved model at missing/model.eqx"),
     (["--gamma", "1", "--clip-target"], "--clip-target needs --gamma below 1"),
+    (["--mix", "sum", "--kl-stop", "ppo"], "--kl-stop ppo needs --mix update: an Adam per term"),
+    (["--thesis-settings", "--kl-stop", "ppo"], "--kl-stop ppo needs --mix update"),  # --thesis-settings: --mix sum
 ]
 
 

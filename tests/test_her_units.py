@@ -82,6 +82,15 @@ def test_recent_indices_are_the_newest_transitions():
     assert got == sorted([(12.0, s) for s in range(T)] + [(11.0, 3), (11.0, 4)])
 
 
+def test_recent_indices_spread_over_all_held_while_b_holds_fewer_than_asked():
+    """eta = recent before B holds M transitions: each held transition as often as the others (within one).
+    Defect it fails on: the indices older than B holds clamped to its oldest, which then took most of the batch."""
+    buf = fill(H.buffer_init(4, T, OD, GD, AD), 2)  # 10 transitions held, 23 asked for
+    ep, t = H.sample_indices(buf, None, 23, recent=True)
+    counts = np.unique(ep * T + t, return_counts=True)[1]
+    assert len(counts) == 2 * T and counts.max() - counts.min() <= 1
+
+
 def test_normaliser_matches_numpy_over_all_data_seen():
     rng = np.random.default_rng(0)
     s = H.RunningStats.init(3)
@@ -260,16 +269,15 @@ def test_steps_after_the_kl_stop_move_nothing():
 
 def test_kl_stop_ppo_halts_the_ppo_term_and_lets_the_q_term_go_on():
     """--kl-stop ppo: the KL stop ends the PPO term's steps at the same step as --kl-stop both, and the Q term takes
-    the rest of the 40, climbing Q further while log sigma (which only PPO moves) stays where PPO left it.
-    Defects it fails on: the halted step kept as the old parameters (no Q steps after the stop); the Q-only step
-    taking PPO's momentum on log sigma in --mix sum."""
-    for mix in ("sum", "update"):
-        _, critic, norm, q_obs, q_goal, *_, both, st_both = run_policy_phase(4, 40, 3e-2, 0.5, mix)
-        *_, ppo, st_ppo = run_policy_phase(4, 40, 3e-2, 0.5, mix, kl_stop="ppo")
-        assert 0 < int(st_ppo["pi_iters"]) == int(st_both["pi_iters"]) < 40, mix
-        np.testing.assert_array_equal(np.asarray(ppo.log_std), np.asarray(both.log_std), err_msg=mix)
-        xq = H.net_input(norm, q_obs[0], q_goal[0])
-        assert float(critic(xq, ppo(xq)).mean()) > float(critic(xq, both(xq)).mean()) + 1e-3, mix
+    the rest of the 40, climbing Q further while log sigma (which only PPO moves) stays where PPO left it (with
+    --mix update, an Adam per term: one shared Adam would carry PPO's momentum on, so --mix sum refuses it).
+    Defect it fails on: the halted step kept as the old parameters (no Q steps after the stop)."""
+    _, critic, norm, q_obs, q_goal, *_, both, st_both = run_policy_phase(4, 40, 3e-2, 0.5, "update")
+    *_, ppo, st_ppo = run_policy_phase(4, 40, 3e-2, 0.5, "update", kl_stop="ppo")
+    assert 0 < int(st_ppo["pi_iters"]) == int(st_both["pi_iters"]) < 40
+    np.testing.assert_array_equal(np.asarray(ppo.log_std), np.asarray(both.log_std))
+    xq = H.net_input(norm, q_obs[0], q_goal[0])
+    assert float(critic(xq, ppo(xq)).mean()) > float(critic(xq, both(xq)).mean()) + 1e-3
 
 
 def test_no_learn_std_keeps_sigma_constant():

@@ -86,7 +86,8 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # A change that adds lines to the algorithm takes as many out, or raises the ceiling in the same commit, saying why:
 # +4 / +4 / +7 for --policy-width/--policy-depth (the policy's size, a lever for FetchPickAndPlace).
 # +1 / +1 / 0: ppgi.py and ppgi_cv.py pass MjData between processes as its pickle (each unpickled one leaked its model).
-CEILINGS = {"ppgi.py": 704, "ppgi_cv.py": 737, "ppgi_her.py": 915}
+# 0 / 0 / -4: --kl-stop ppo refused with --mix sum (one shared Adam carried the halted PPO term on by momentum).
+CEILINGS = {"ppgi.py": 704, "ppgi_cv.py": 737, "ppgi_her.py": 911}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
