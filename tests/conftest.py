@@ -14,13 +14,17 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-# One JAX compilation cache for the whole session, this process and every script it starts: the same kernels
-# at the same shapes compile once (a tiny run takes ~4 s instead of ~13 s here). Tests that count compilations
-# switch it off.
-_CACHE = tempfile.mkdtemp(prefix="ppgi-jax-cache-")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+# One JAX compilation cache for the whole session, every pytest-xdist worker and every script a test starts: the
+# same kernels at the same shapes compile once (a tiny run takes ~4 s instead of ~13 s here). The main pytest
+# process makes it before the workers start, and they inherit it; a directory per worker would share nothing, as
+# JAX's cache key depends on the directory. A size limit turns on JAX's file lock (it needs `filelock`), so no
+# process reads an entry another is still writing. Tests that count compilations switch it off.
+if "PPGI_TESTS_JAX_CACHE" not in os.environ:
+    os.environ["PPGI_TESTS_JAX_CACHE"] = tempfile.mkdtemp(prefix="ppgi-jax-cache-")
+    atexit.register(shutil.rmtree, os.environ["PPGI_TESTS_JAX_CACHE"], ignore_errors=True)
 os.environ.update(
-    JAX_COMPILATION_CACHE_DIR=_CACHE,
+    JAX_COMPILATION_CACHE_DIR=os.environ["PPGI_TESTS_JAX_CACHE"],
+    JAX_COMPILATION_CACHE_MAX_SIZE=str(8 << 30),
     JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
     JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
 )

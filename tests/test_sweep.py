@@ -183,14 +183,17 @@ def test_every_experiment_runs_flags_the_scripts_accept():
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     sweep = importlib.import_module("sweep")
     sweep_stats = importlib.import_module("sweep_stats")
-    checked = set()
+    checked, parsed = set(), {}
     for name, exp in sweep.EXPERIMENTS.items():
         for budget in exp.budgets:
             for r in sweep.make_runs(name, budget, "/nonexistent"):
                 argv = sweep.slurm_argv(r, 8)[1:]  # r.argv() and --num-envs: the local run's flags, checked too
-                module = importlib.import_module(r.script[:-3])
-                args = tyro.cli(module.Args, args=argv, default=module.cli_defaults(argv))
-                args = module.check_args(args)
+                i = argv.index("--seed")  # a run's seeds differ in this flag alone: each other flag set parses once
+                key = (r.script, *argv[:i], *argv[i + 2 :])
+                if key not in parsed:
+                    module = importlib.import_module(r.script[:-3])
+                    parsed[key] = module.check_args(tyro.cli(module.Args, args=argv, default=module.cli_defaults(argv)))
+                args = parsed[key]
                 text = sweep_stats.figure_title(exp, budget) + " ".join(exp.panels)  # what its figure says of the batch
                 for n, k, workers in re.findall(r"batch (\d+)(?: x (\d+)| on each of (\d+))?", text):
                     assert args.batch_size == int(n) * int(k or workers or 1), (name, budget, r.label, text)
