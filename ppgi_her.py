@@ -809,7 +809,7 @@ def train(args: Args, run):
     eval_envs, _ = make_vector_env(args.env_id, args.num_envs, args.seed + 10_000, mode, args.capture_video)
     eval_env = make_env(args.env_id)()  # evaluation's episodes are this env's in a row; eval_envs play them
     eval_env.reset(seed=args.seed + 10_000)
-    compute_reward = make_env(args.env_id)().unwrapped.compute_reward  # vectorised over a batch
+    compute_reward = eval_env.unwrapped.compute_reward  # stateless, vectorised over a batch
     (obs_dim, goal_dim), act_dim = env_dims(envs.single_observation_space), envs.single_action_space.shape[0]
     sizes = (args.critic_width, args.critic_depth), (args.policy_width, args.policy_depth)
     key = jax.random.PRNGKey(args.seed)
