@@ -1,7 +1,10 @@
 """Shared test helpers: the scripts live at the repository root and are imported as modules."""
 
 import atexit
+import glob
+import hashlib
 import importlib
+import json
 import os
 import shutil
 import subprocess
@@ -10,6 +13,7 @@ import tempfile
 import warnings
 
 import pytest
+from filelock import FileLock
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -50,6 +54,28 @@ def run_script(script, args, cwd, timeout=600, env=None):
         timeout=timeout,
         env={**os.environ, **(env or {})},
     )
+
+
+@pytest.fixture(scope="session")
+def shared_run(tmp_path_factory, worker_id):
+    """shared_run(script, *args): the run folder of `python SCRIPT ARGS...`, made once for the whole session, both
+    pytest-xdist workers included, for the runs that several tests make with the same flags. Tests only read it
+    (one that changes a run copies it first)."""
+    root = tmp_path_factory.getbasetemp() if worker_id == "master" else tmp_path_factory.getbasetemp().parent
+
+    def get(script, *args):
+        cwd = root / f"shared-{hashlib.sha1(json.dumps([script, *args]).encode()).hexdigest()[:16]}"
+        with FileLock(f"{cwd}.lock"):  # the other worker, wanting the same run, waits for this one
+            if not (cwd / "done").exists():
+                shutil.rmtree(cwd, ignore_errors=True)
+                cwd.mkdir()
+                p = run_script(script, list(args), cwd)
+                assert p.returncode == 0, p.stderr
+                (cwd / "done").touch()
+        (run_dir,) = glob.glob(os.path.join(cwd, "runs", "*"))
+        return run_dir
+
+    return get
 
 
 @pytest.fixture

@@ -101,13 +101,11 @@ def test_fetch_push_at_nu_one_keeps_q_within_the_returns_range(run, tmp_path):
         assert all(np.isfinite(float(r[column])) for r in rows), column
 
 
-def test_evaluation_runs_on_envs_of_its_own(run, tmp_path):
-    """--n-eval-episodes changes the evaluation, not the training curve."""
-    curves = []
-    for n in ("1", "3"):
-        (tmp_path / n).mkdir()
-        p = run("ppgi_her.py", *TINY["ppgi_her.py"], "--n-eval-episodes", n, cwd=tmp_path / n)
-        assert p.returncode == 0, p.stderr
-        learned = lambda r: {k: v for k, v in r.items() if k.startswith(("charts/", "losses/")) and k != "charts/SPS"}
-        curves.append([learned(r) for r in progress(tmp_path / n)])
+def test_evaluation_runs_on_envs_of_its_own(run, tmp_path, shared_run):
+    """--n-eval-episodes changes the evaluation, not the training curve (2 episodes in TINY, then 3)."""
+    p = run("ppgi_her.py", *TINY["ppgi_her.py"], "--n-eval-episodes", "3")
+    assert p.returncode == 0, p.stderr
+    shared = os.path.dirname(os.path.dirname(shared_run("ppgi_her.py", *TINY["ppgi_her.py"])))
+    learned = lambda r: {k: v for k, v in r.items() if k.startswith(("charts/", "losses/")) and k != "charts/SPS"}
+    curves = [[learned(r) for r in progress(cwd)] for cwd in (shared, tmp_path)]
     assert curves[0] == curves[1] and len(curves[0]) == 3

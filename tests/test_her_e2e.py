@@ -7,7 +7,7 @@ import os
 import re
 
 import pytest
-from conftest import NO_CACHE, assert_one_line_error, assert_refused_by_the_parser, assert_runs_copied_alone, run_script
+from conftest import NO_CACHE, assert_one_line_error, assert_refused_by_the_parser, assert_runs_copied_alone
 from conftest import TINY as CONFTEST_TINY
 
 TINY = CONFTEST_TINY["ppgi_her.py"][2:]  # the tiny run without its --env-id
@@ -188,13 +188,10 @@ FLIPPED = [  # (flag, a column the option changes in the first rows)
 ]
 
 
-@pytest.fixture(scope="module")
-def defaults_run(tmp_path_factory):
+@pytest.fixture
+def defaults_run(shared_run):
     """The tiny run at the defaults, every option below on: the run each flipped one is compared with."""
-    cwd = tmp_path_factory.mktemp("defaults")
-    p = run_script("ppgi_her.py", ["--env-id", "FetchPush-v4", *TINY], cwd)
-    assert p.returncode == 0, p.stderr
-    return progress(cwd)
+    return progress(os.path.dirname(os.path.dirname(shared_run("ppgi_her.py", "--env-id", "FetchPush-v4", *TINY))))
 
 
 def test_the_defaults_clip_targets_to_the_returns_range(defaults_run):

@@ -21,16 +21,16 @@ import time
 
 import pytest
 from conftest import ROOT, TINY, run_script
-from test_reliability import LONG, only_run, rows, start, uninterrupted, wait_for_rows
+from test_reliability import LONG, only_run, rows, start, wait_for_rows
 
 import ppgi
 import ppgi_her
 
 
-@pytest.fixture(scope="module")
-def her_curve(tmp_path_factory):
+@pytest.fixture
+def her_curve(shared_run):
     """The uninterrupted LONG run of ppgi_her.py (checkpoints change nothing learned: one curve for all)."""
-    return uninterrupted("ppgi_her.py", tmp_path_factory.mktemp("her_curve"))
+    return rows(shared_run("ppgi_her.py", *LONG["ppgi_her.py"]))
 
 
 # ---------------------------------------------------------------- TensorBoard on resume

@@ -64,19 +64,18 @@ def wait_for_rows(cwd, n, proc, timeout=300):
     raise AssertionError("no progress")
 
 
-def uninterrupted(script, tmp_path, extra=()):
-    cwd = tmp_path / "full"
-    cwd.mkdir()
-    p = run_script(script, [*LONG[script], *extra], cwd)
-    assert p.returncode == 0, p.stderr
-    return rows(only_run(cwd))
+@pytest.fixture
+def uninterrupted(shared_run):
+    """uninterrupted(script): the rows of its LONG run, straight through. Checkpoints change nothing learned, so this
+    one run (with the default --checkpoint-every) is the curve that every interrupted and resumed run must give."""
+    return lambda script: rows(shared_run(script, *LONG[script]))
 
 
 @pytest.mark.parametrize(
     "script,sig", [("ppgi_her.py", signal.SIGINT), ("ppgi.py", signal.SIGTERM), ("ppgi_cv.py", signal.SIGINT)]
 )
-def test_interrupt_writes_a_checkpoint_and_resume_continues_the_curve_bit_for_bit(tmp_path, script, sig):
-    expected = uninterrupted(script, tmp_path, ["--checkpoint-every", "0"])
+def test_interrupt_writes_a_checkpoint_and_resume_continues_the_curve_bit_for_bit(tmp_path, uninterrupted, script, sig):
+    expected = uninterrupted(script)
     cwd = tmp_path / "cut"
     cwd.mkdir()
     proc = start(script, [*LONG[script], "--checkpoint-every", "0"], cwd)
@@ -100,10 +99,10 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues_the_curve_bit_for_bi
 
 
 @pytest.mark.parametrize("script", ["ppgi_her.py", "ppgi.py"])
-def test_sigkill_at_any_moment_leaves_a_checkpoint_that_resumes_to_the_same_curve(tmp_path, script):
+def test_sigkill_at_any_moment_leaves_a_checkpoint_that_resumes_to_the_same_curve(tmp_path, uninterrupted, script):
     """SIGKILL gives no chance to clean up: the periodic checkpoint (written beside, then renamed) survives
     whole, and rows logged after it are redone identically."""
-    expected = uninterrupted(script, tmp_path, ["--checkpoint-every", "1"])
+    expected = uninterrupted(script)
     cwd = tmp_path / "killed"
     cwd.mkdir()
     proc = start(script, [*LONG[script], "--checkpoint-every", "1"], cwd)
@@ -433,11 +432,15 @@ def test_bad_reliability_flags_get_one_line(cli, tmp_path, script, args, message
     assert not os.path.exists(tmp_path / "runs")
 
 
-def test_a_run_logged_with_fewer_columns_resumes_with_its_own(run, tmp_path):
+def copied(run_dir, cwd):
+    """A shared run folder copied into cwd/runs, for a test that changes it."""
+    return shutil.copytree(run_dir, os.path.join(cwd, "runs", os.path.basename(run_dir)))
+
+
+def test_a_run_logged_with_fewer_columns_resumes_with_its_own(run, tmp_path, shared_run):
     """A run begun by an older script, which logged fewer columns (before charts/lifted, say), resumes under today's
     and keeps its own columns. Defect it fails on: the CSV writer refusing the new keys (a traceback, exit 1)."""
-    assert run("ppgi_her.py", *TINY["ppgi_her.py"]).returncode == 0
-    run_dir = only_run(tmp_path)
+    run_dir = copied(shared_run("ppgi_her.py", *TINY["ppgi_her.py"]), tmp_path)
     path, ckpt = os.path.join(run_dir, "progress.csv"), os.path.join(run_dir, "checkpoint.ckpt")
     with open(path, newline="") as f:
         old = [{k: v for k, v in r.items() if k != "charts/lifted"} for r in csv.DictReader(f)]
@@ -457,12 +460,11 @@ def test_a_run_logged_with_fewer_columns_resumes_with_its_own(run, tmp_path):
     assert [int(r["global_step"]) for r in resumed] == [100, 200, 300, 400, 500] and list(resumed[-1]) == list(old[0])
 
 
-def test_a_checkpoint_holding_whole_env_states_resumes_as_one_holding_their_rngs(run, tmp_path):
+def test_a_checkpoint_holding_whole_env_states_resumes_as_one_holding_their_rngs(run, tmp_path, shared_run):
     """ppgi_her.py's checkpoints hold each env's RNG state (every cycle begins with a reset); those of older versions
     held each env's whole state, and the one in-process evaluation env's as `eval_envs`. Both resume to the same
     rows. Defect it fails on: the older form handed to the RNG setter (a ValueError traceback)."""
-    assert run("ppgi_her.py", *TINY["ppgi_her.py"]).returncode == 0
-    new = only_run(tmp_path)
+    new = copied(shared_run("ppgi_her.py", *TINY["ppgi_her.py"]), tmp_path)
     old = os.path.join(tmp_path, "runs", "older")
     shutil.copytree(new, old)
     ckpt = os.path.join(old, "checkpoint.ckpt")
