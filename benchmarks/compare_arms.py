@@ -6,6 +6,7 @@ soon each arm learns and how steadily it holds what it learned.
         --arm "nu = 0.8" benchmarks/results/fetchpush_defaults_nu08/seed{1,2,3}.csv \
         --arm "nu = 1" benchmarks/results/fetchpush_defaults_nu1/seed{1,2,3}.csv
 
+With --until, every run is read only to that step (arms stopped at different steps compare over the same steps).
 Steadiness is read two ways. From each seed's first evaluation >= 0.9 to its end: the share of evaluations >= 0.8,
 the least, and how many fall below 0.6 (these depend on when the seed learned). Over a window, each run's last
 --window steps or, with --window-from, its evaluations from that step on (pick a step that every seed has passed 0.9
@@ -83,6 +84,7 @@ def main(argv=None):
         "--window", type=int, default=300_000, help="env steps at the end of each run read for the mean and spread"
     )
     p.add_argument("--window-from", type=int, help="read the window from this env step on instead")
+    p.add_argument("--until", type=int, help="read every run only to this env step: arms stopped at different steps")
     p.add_argument("--eval-episodes", type=int, default=50, help="episodes per evaluation (for the sampling spread)")
     p.add_argument("--title", default="")
     a = p.parse_args(argv)
@@ -98,12 +100,13 @@ def main(argv=None):
         runs = []
         for path in paths:
             try:
-                runs.append(evals(path, a.metric))
+                runs.append([(s, v) for s, v in evals(path, a.metric) if a.until is None or s <= a.until])
             except (OSError, KeyError, ValueError) as e:
                 print(f"compare_arms.py: error: cannot read {a.metric} from {path}: {e}", file=sys.stderr)
                 return 2
             if not runs[-1]:
-                print(f"compare_arms.py: error: {path} has no {a.metric} yet", file=sys.stderr)
+                until = "" if a.until is None else f" by step {a.until}"
+                print(f"compare_arms.py: error: {path} has no {a.metric}{until} yet", file=sys.stderr)
                 return 2
         arms.append((label, paths, runs))
     w = f"from {a.window_from:,}" if a.window_from is not None else f"last {a.window // 1000}k steps"

@@ -72,6 +72,7 @@ def test_bad_input_one_line(tmp_path):
         (["--arm", "x", ok, "--window", "0"], "--window must be positive"),
         (["--arm", "x", ok, "--eval-episodes", "-1"], "--eval-episodes must be positive"),
         (["--arm", "x", ok, "--window-from", "20000"], "x: no evaluation from step 20000 on"),
+        (["--arm", "x", ok, "--until", "5000"], "has no eval/success_rate by step 5000"),
     ):
         p = run_script(SCRIPT, [str(tmp_path / "o.png"), *args], tmp_path, timeout=60)
         lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
@@ -80,3 +81,13 @@ def test_bad_input_one_line(tmp_path):
         assert not (tmp_path / "o.png").exists()
     p = run_script(SCRIPT, [str(tmp_path / "o.png"), "--arm", "x", ok], tmp_path, timeout=60)
     assert p.returncode == 0 and (tmp_path / "o.png").stat().st_size > 0, p.stderr
+
+
+def test_until_reads_every_run_to_the_same_step(tmp_path):
+    """--until: the late learner's 0.9 at 110k is past step 100k, so read to there it has none."""
+    late = write(tmp_path / "c.csv", [0.0, 0.3, 0.6] + [0.2] * 7 + [0.9] * 3)
+    table = lambda *extra: run_script(SCRIPT, [str(tmp_path / "o.png"), "--arm", "late", late, *extra], tmp_path)
+    whole, cut = table(), table("--until", "100000")
+    assert whole.returncode == 0 and cut.returncode == 0, whole.stderr + cut.stderr
+    assert whole.stdout.splitlines()[-1].startswith("| late | 1 | 110k |")
+    assert cut.stdout.splitlines()[-1].startswith("| late | 1 | - |")
