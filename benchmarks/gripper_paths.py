@@ -82,18 +82,13 @@ def global_step_of(path, cfg):
     return cfg["total_timesteps"] // unit * unit
 
 
-def load(ph, path, cfg, envs):
-    """The actor and normaliser of a saved model, rebuilt as ppgi_her.evaluate_saved does."""
+def load(ph, path, cfg):
+    """The actor and normaliser of a saved model, in the shapes of its run's config (as --eval-model loads it)."""
     import equinox as eqx  # noqa: PLC0415
-    import jax  # noqa: PLC0415
 
-    sp = envs.single_observation_space
-    od, gd, ad = sp["observation"].shape[0], sp["desired_goal"].shape[0], envs.single_action_space.shape[0]
-    actor, critic, _ = ph.build_models(od, gd, ad, cfg["policy_std"], jax.random.PRNGKey(0))
     try:
-        actor, _, obs_stats, goal_stats = eqx.tree_deserialise_leaves(
-            path, (actor, critic, ph.RunningStats.init(od), ph.RunningStats.init(gd))
-        )
+        like = ph.model_like(ph.resolve_env_id(cfg["env_id"]), cfg)
+        actor, _, obs_stats, goal_stats = eqx.tree_deserialise_leaves(path, like)
     except Exception as e:  # a truncated file, or one of another env's shapes
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
     return actor, (obs_stats.params(), goal_stats.params())
@@ -107,7 +102,7 @@ def paths_of(ph, model, cfg, n_episodes, seed):
     # one env: episode i starts from the same state in every panel
     envs, _ = ph.make_vector_env(env_id, 1, seed, gym.vector.AutoresetMode.DISABLED)
     try:
-        actor, norm = load(ph, model, cfg, envs)
+        actor, norm = load(ph, model, cfg)
         policy = ph.make_policy(actor, norm, None, envs.single_action_space, deterministic=True)
         ep = ph.run_episodes(envs, policy, n_episodes, gym.spec(env_id).max_episode_steps)
     finally:

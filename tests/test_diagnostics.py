@@ -1,0 +1,83 @@
+"""The diagnostics that read a ppgi_her.py run: benchmarks/critic_error.py (the off-policy critic against the returns
+of the mean action) and benchmarks/gripper_paths.py (Fig. 10's paths). Both load the policy and critic of a run whose
+networks are not the thesis' sizes, critic_error.py reads a checkpoint as the saved model of the same step, its
+returns are discounted from each step on, and bad input is one line and exit code 2."""
+
+import csv
+import glob
+import os
+import sys
+
+import jax
+import numpy as np
+import pytest
+from conftest import ROOT, TINY
+
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+import critic_error  # noqa: E402
+import gripper_paths  # noqa: E402
+
+import ppgi_her  # noqa: E402
+
+
+def test_returns_are_discounted_from_each_step_to_the_end():
+    rewards = np.array([[-1.0, -1.0, -1.0, 0.0], [0.0, -1.0, 0.0, -1.0]])
+    g = critic_error.discounted_returns(rewards, 0.5)
+    assert np.allclose(g, [[-1.75, -1.5, -1.0, 0.0], [-0.625, -1.25, -0.5, -1.0]])
+    long = critic_error.discounted_returns(-np.ones((1, 400)), 0.98)
+    assert np.allclose(long[0, :50], -(1 - 0.98 ** (400 - np.arange(50))) / 0.02)
+
+
+@pytest.fixture(scope="module")
+def sized_run(tmp_path_factory):
+    """A tiny FetchPush run with networks of other sizes than the defaults, saved at its end (checkpoint and model)."""
+    from conftest import run_script  # noqa: PLC0415
+
+    cwd = tmp_path_factory.mktemp("sized")
+    sizes = ["--critic-width", "24", "--critic-depth", "3", "--policy-width", "16", "--policy-depth", "1"]
+    p = run_script("ppgi_her.py", [*TINY["ppgi_her.py"], *sizes, "--save-model"], cwd)
+    assert p.returncode == 0, p.stderr
+    (run_dir,) = glob.glob(os.path.join(cwd, "runs", "*"))
+    return run_dir
+
+
+def test_a_checkpoint_reads_as_the_saved_model_of_its_step(sized_run):
+    _, step, *from_ckpt = critic_error.load(ppgi_her, sized_run)
+    _, _, *from_model = critic_error.load(ppgi_her, os.path.join(sized_run, "model.eqx"))
+    assert step == 300
+    for a, b in zip(jax.tree.leaves(from_ckpt), jax.tree.leaves(from_model), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert from_ckpt[0].mean.width_size == 16 and from_ckpt[1].net.depth == 3
+
+
+def test_critic_error_writes_its_table(sized_run, tmp_path, capsys):
+    out = tmp_path / "ce.csv"
+    critic_error.main([sized_run, "--episodes", "2", "--horizon", "5", "--out", str(out)])
+    rows = list(csv.DictReader(open(out)))
+    assert [r["goal"] for r in rows] == ["env", "env (ended at it)", "env (did not)", "hindsight"]
+    assert rows[0]["global_step"] == "300" and rows[0]["states"] == "100"  # 2 episodes x T = 50 steps
+    assert np.isfinite(float(rows[0]["q_mean"])) and float(rows[0]["return_mean"]) <= 0
+    assert "returns within" in capsys.readouterr().out
+
+
+def test_gripper_paths_draws_a_model_of_other_sizes(sized_run, tmp_path):
+    out = tmp_path / "paths.png"
+    gripper_paths.main([os.path.join(sized_run, "model.eqx"), "--episodes", "1", "--out", str(out)])
+    assert out.is_file() and len(list(csv.DictReader(open(tmp_path / "paths_paths.csv")))) == 51
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["nowhere"], "nowhere is neither a run folder nor a model .eqx"),
+        (["nowhere.eqx"], "no such model: nowhere.eqx"),
+        (["."], "no checkpoint.ckpt in . (see ppgi_her.py --checkpoint-every)"),
+        ([".", "--episodes", "0"], "--episodes must be positive, got 0"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_code_2(args, message, capsys, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        critic_error.main(args)
+    assert e.value.code == 2
+    assert capsys.readouterr().err == f"critic_error.py: error: {message}\n"
