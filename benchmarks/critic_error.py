@@ -127,6 +127,8 @@ def measure(ph, actor, critic, obs_stats, goal_stats, cfg, n_episodes, horizon, 
     success = ep.reward[:, T - 1] == 0  # Fetch's reward: 0 at the goal, else -1
     moved = np.linalg.norm(ep.ag[:, 1 : T + 1] - ep.ag[:, :1], axis=-1).max(1) > 0.01
     shares = dict(success=success.mean(), moved=moved.mean(), lifted=ph.lifted(ep._replace(ag=ep.ag[:, : T + 1])))
+    if env_id.startswith("FetchReach"):  # its achieved goal is the gripper: there is no object to move or lift
+        shares = dict(success=shares["success"])
     hindsight = ep.ag[:, T]  # where the object is after T steps
     h_reward = compute_reward(ep.ag[:, 1:], np.repeat(hindsight[:, None], T + horizon, 1), None).astype(np.float32)
     rows = []
