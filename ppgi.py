@@ -160,10 +160,13 @@ def resolve_args(args: Args) -> Args:
     """The env id that runs, the number of envs and the checks that need them."""
     env_id, S = resolve_env_id(args.env_id), args.steps_per_epoch
     num_envs = args.num_envs or max(d for d in range(1, min(S, os.cpu_count() or 1) + 1) if S % d == 0)
+    epochs = args.total_timesteps // S  # Sec. 6.3.5's schedule begins after nu-hold-epochs, if the run gets there
+    held = f"nu is held {args.nu_hold_epochs} epochs, the run has {epochs}"
     for bad, msg in [
         (S % num_envs, f"--steps-per-epoch ({S}) must be a multiple of --num-envs ({num_envs})"),
         (args.total_timesteps < S, f"--total-timesteps {args.total_timesteps} is below one epoch ({S} steps)"),
         (args.buffer_size < S, f"--buffer-size {args.buffer_size} must hold one epoch ({S} transitions)"),
+        (args.nu_end is not None and args.nu_hold_epochs >= epochs, f"--nu-end never takes effect: {held}"),
     ]:
         if bad:
             raise UsageError(msg)
@@ -930,7 +933,7 @@ def load_run(args: Args, given):
         raise UsageError(f"no checkpoint in {run_dir}: nothing to resume (see --checkpoint-every)")
     try:
         with open(path, "rb") as f:
-            saved = pickle.load(f)  # it holds pickled MjData: load only checkpoints you trust, as any pickle
+            saved = pickle.load(f)  # a pickle (the locomotion envs' MjData too): load only checkpoints you trust
         script, theirs = saved["script"], saved["config"]
     except Exception:
         raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None

@@ -2,7 +2,8 @@
 
 Thesis Sec. 5.3: Algorithm 2 (PPGI) whose replay buffer B holds HER-relabelled transitions (Algorithm 1, `future`
 strategy). Each cycle the Gaussian policy collects E episodes (D), an off-policy critic Q_w is fitted on hindsight
-transitions from B, and the policy follows (`nu = 0` is PPO, where HER has no effect; `nu = 1` the "DDPG variant")
+transitions from B, and the policy follows (`nu = 1` is the "DDPG variant"; `nu = 0` is PPO, which HER reaches
+only through the goal normaliser)
 
     (1 - nu) * PPO-clip(A_hat)  +  nu * mean_j Q_w(s_j, g_j, mu_theta(s_j, g_j))      (Eq. 36)
 
@@ -56,7 +57,7 @@ class Args:
     env_id: str = "FetchPush-v4"
     """a gymnasium-robotics goal task: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide (-v2/-v3 run as -v4)"""
     total_timesteps: Annotated[int | None, unset("INT", "per task")] = None
-    """total env steps, rounded down to whole cycles; default 600k, FetchReach 20k (--thesis-settings: 2M)"""
+    """total env steps, rounded down to whole cycles; default 600k, FetchReach 20k (--thesis-settings: 4M, 2M)"""
     num_envs: Annotated[int | None, unset("INT", "per CPU count")] = None
     """env processes stepped in parallel: the largest divisor of episodes-per-cycle <= the CPU count"""
     save_model: bool = False
@@ -81,7 +82,7 @@ class Args:
     # Sec. 5.3, 6.3, App. A.3 and its code: also no target clip, action penalty or strong exploration, 10-episode
     # evaluations every 16 (FetchReach 10) cycles. Without it the defaults are those measured on FetchPush (README).
     thesis_settings: bool = False
-    """the thesis' settings as the defaults (50-episode cycles, batch 4096, --mix sum, a trained sigma, 2M steps)"""
+    """the thesis' settings as the defaults (50-episode cycles, batch 4096, --mix sum, a trained sigma, 4M steps)"""
 
     # Algorithm 2 / Sec. 5.3
     nu: Annotated[float | None, unset("FLOAT", "per task")] = None
@@ -200,8 +201,8 @@ def resolve_args(args: Args) -> Args:
     env_id = resolve_env_id(args.env_id)
     reach, E, T = env_id.startswith("FetchReach"), args.episodes_per_cycle, gym.spec(env_id).max_episode_steps
     num_envs = args.num_envs or max(d for d in range(1, min(E, os.cpu_count() or 1) + 1) if E % d == 0)
-    if args.thesis_settings:  # batch: 4 MPI workers x 256 / 1024 (Sec. 6.3.3); epochs of 10 / 16 cycles
-        batch_size, cycles, total = (1024, 10, 2_000_000) if reach else (4096, 16, 2_000_000)
+    if args.thesis_settings:  # batch: 4 MPI workers x 256 / 1024; epochs of 10 / 16 cycles; 100 epochs (Sec. 6.3.3)
+        batch_size, cycles, total = (1024, 10, 2_000_000) if reach else (4096, 16, 4_000_000)
     else:  # an evaluation every 2k / 10k steps
         batch_size, cycles, total = 1024, (2000 if reach else 10_000) // (E * T) or 1, (20_000 if reach else 600_000)
     total = args.total_timesteps or total
@@ -220,6 +221,9 @@ def resolve_args(args: Args) -> Args:
     hold, every = (400, 100) if args.thesis_settings else (round(0.4 * epochs), max(1, round(0.1 * epochs)))
     defaults |= dict(nu_hold_epochs=hold if args.nu_hold_epochs is None else args.nu_hold_epochs)
     defaults |= dict(nu_step_every=every if args.nu_step_every is None else args.nu_step_every)
+    held, visited = defaults["nu_hold_epochs"], -(-(total // (E * T)) // defaults["cycles_per_epoch"])
+    if args.nu_end is not None and held >= visited:  # Sec. 6.3.5's schedule would never begin
+        raise UsageError(f"--nu-end never takes effect: nu is held {held} epochs, the run has {visited}")
     return replace(args, env_id=env_id, num_envs=num_envs, **defaults)
 
 
@@ -1137,7 +1141,7 @@ def load_run(args: Args, given):
         raise UsageError(f"no checkpoint in {run_dir}: nothing to resume (see --checkpoint-every)")
     try:
         with open(path, "rb") as f:
-            saved = pickle.load(f)  # it holds pickled MjData: load only checkpoints you trust, as any pickle
+            saved = pickle.load(f)  # a pickle (the locomotion envs' MjData too): load only checkpoints you trust
         script, theirs = saved["script"], saved["config"]
     except Exception:
         raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None

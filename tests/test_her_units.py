@@ -341,10 +341,24 @@ def test_nu_annealing_at_the_defaults_ends_within_the_budget():
     epochs = args.total_timesteps // (args.episodes_per_cycle * T_FETCH * args.cycles_per_epoch)
     assert (epochs, args.nu_hold_epochs, args.nu_step_every) == (60, 24, 6)
     assert H.nu_at(args.nu_hold_epochs - 1, args) == 1.0 and H.nu_at(epochs - 1, args) == pytest.approx(0.2)
-    thesis = H.resolve_args(H.replace(H.cli_defaults(["--thesis-settings"]), env_id="FetchPush-v4", nu_end=0.0))
+    thesis = H.replace(H.cli_defaults(["--thesis-settings"]), env_id="FetchPush-v4", total_timesteps=40_000_000)
+    thesis = H.resolve_args(H.replace(thesis, nu_end=0.0))  # Fig. 13's 1000 epochs
     assert (thesis.nu_hold_epochs, thesis.nu_step_every) == (400, 100)
     own = H.resolve_args(H.Args(env_id="FetchPush-v4", nu_end=0.0, nu_hold_epochs=3, nu_step_every=2))
     assert (own.nu_hold_epochs, own.nu_step_every) == (3, 2)  # given flags win
+
+
+def test_an_nu_end_the_run_never_reaches_is_refused():
+    """An annealing whose hold outlasts the run would leave nu where it started without a word: refused, one line.
+    A last, partial epoch counts (600.1k steps at the defaults are 61 epochs, the last one cycle long)."""
+    with pytest.raises(H.UsageError, match="^--nu-end never takes effect: nu is held 60 epochs, the run has 60$"):
+        H.resolve_args(H.Args(env_id="FetchPush-v4", nu_end=0.0, nu_hold_epochs=60))
+    with pytest.raises(H.UsageError, match="held 400 epochs, the run has 100$"):  # the thesis' hold, 4M steps
+        H.resolve_args(H.replace(H.cli_defaults(["--thesis-settings"]), env_id="FetchPush-v4", nu_end=0.0))
+    assert H.resolve_args(H.Args(env_id="FetchPush-v4", nu_end=0.0, nu_hold_epochs=59)).nu_hold_epochs == 59
+    partial = H.Args(env_id="FetchPush-v4", nu_end=0.0, nu_hold_epochs=60, total_timesteps=600_100)
+    assert H.nu_at(60, H.resolve_args(partial)) == pytest.approx(0.6)
+    assert H.resolve_args(H.Args(env_id="FetchPush-v4", nu_hold_epochs=60)).nu_end is None  # no annealing asked
 
 
 @pytest.mark.parametrize("explore", [(0.2, 0.6), (0.3, 0.5), (1.0, 0.6), None])

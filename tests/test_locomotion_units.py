@@ -310,6 +310,15 @@ def test_zero_critic_needs_no_gradient_through_q():
 
 
 @pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_an_nu_end_the_run_never_reaches_is_refused(module):
+    """An annealing whose hold outlasts the run (1M steps are 250 epochs of 4000) would leave nu where it started."""
+    with pytest.raises(module.UsageError, match="^--nu-end never takes effect: nu is held 250 epochs, the run has 250"):
+        module.resolve_args(module.Args(env_id="Hopper-v5", nu_end=0.8, nu_hold_epochs=250))
+    assert module.resolve_args(module.Args(env_id="Hopper-v5", nu_end=0.8, nu_hold_epochs=249)).nu_hold_epochs == 249
+    assert module.resolve_args(module.Args(env_id="Hopper-v5", nu_hold_epochs=250)).nu_end is None
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
 def test_goal_env_is_refused_with_a_pointer_to_ppgi_her(module):
     with pytest.raises(module.UsageError, match="ppgi_her.py"):
         module.resolve_env_id("FetchReach-v4")

@@ -87,7 +87,9 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # +4 / +4 / +7 for --policy-width/--policy-depth (the policy's size, a lever for FetchPickAndPlace).
 # +1 / +1 / 0: ppgi.py and ppgi_cv.py pass MjData between processes as its pickle (each unpickled one leaked its model).
 # 0 / 0 / -4: --kl-stop ppo refused with --mix sum (one shared Adam carried the halted PPO term on by momentum).
-CEILINGS = {"ppgi.py": 704, "ppgi_cv.py": 737, "ppgi_her.py": 911}
+# +3 / +3 / +3: --nu-end refused where the run ends before nu-hold-epochs (the annealing silently never began).
+# 0 / 0 / +1: the module docstring says what HER changes at nu = 0 (the goal normaliser's statistics).
+CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 915}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
