@@ -137,6 +137,10 @@ class Args:
     kl_stop: Literal["both", "ppo"] = "both"
     # `ppo` (not in the thesis; Alg. 2 line 21 has no KL stop): the Q term takes every one of the pi_iters steps
     """what the KL stop halts: `both` terms of Eq. 36 (the original HER code), or the `ppo` term only (--mix update)"""
+    kl_estimate: Literal["sample", "exact"] = "sample"
+    # `exact` (not in the thesis; TRPO's KL of two Gaussians): D's 100 actions, drawn from App. A.5's mixture, give an
+    # estimate whose noise is of the order of target-kl itself, and which the mixture's uniform part biases
+    """the KL stop's KL: `sample`, on D's actions (the original HER code); `exact`, two Gaussians' at D's states"""
     vf_lr: float = 1e-3
     """Adam learning rate of the on-policy critic V_u"""
     v_iters: int = 40
@@ -661,6 +665,14 @@ def ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef, weight=1.0):
     return -ppo, aux | dict(ppo_objective=ppo)
 
 
+def gaussian_kl(actor_k, actor, x):
+    """KL(pi_theta_k || pi_theta) in closed form, averaged over the states x: what the sampled estimate on D estimates
+    without its noise (on E * T = 100 actions, of the order of target-kl) or the bias of actions drawn from a mixture
+    whose uniform part is centred on 0, not mu_theta_k."""
+    mu_k, ls_k, mu, ls = actor_k(x), actor_k.log_std, actor(x), actor.log_std
+    return jnp.mean(jnp.sum(ls - ls_k + (jnp.exp(2 * ls_k) + (mu_k - mu) ** 2) / (2 * jnp.exp(2 * ls)) - 0.5, -1))
+
+
 def q_loss(actor, critic, xq, action_l2=0.0):
     """Eq. 36's second term as a loss, -mean_j Q_w(s_j, mu_theta(s_j)) [+ action_l2 * mean_j mu_theta(s_j)^2].
     Q_w is not differentiated (only `actor` is), and the Q term reaches the mean network only."""
@@ -695,9 +707,10 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     """Alg. 2 lines 20-21: pi_iters full-batch Adam steps on Eq. 36, a fresh draw of M states from B per step
     (q_obs/q_goal are [pi_iters, M, ...]). Early stop once approx. KL > target_kl (the original HER code's rule;
     only if nu < 1): --kl-stop both halts the whole update, --kl-stop ppo the PPO term, the Q term stepping on."""
-    x = net_input(norm, data.obs, data.goal)
+    x, actor_k = net_input(norm, data.obs, data.goal), actor
     # pi_theta_k is evaluated here with the normaliser of this update, so the first ratio is exactly 1.
     logp_old = lax.stop_gradient(actor.log_prob(x, data.action))
+    kl_of = lambda actor, aux: aux["approx_kl"] if args.kl_estimate == "sample" else gaussian_kl(actor_k, actor, x)
     params, static = eqx.partition(actor, eqx.is_array)
     opt, weight = optax.adam(args.policy_lr), ppo_weight(logp_old, data.behaviour_logp)
     ppo_args = (x, data.action, logp_old, data.learning_signal, nu, args.clip_coef, weight)
@@ -727,7 +740,7 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
         params, opt_state, stopped = carry
         actor = eqx.combine(params, static)
         loss, aux, (updates, new_state), q_only = update(actor, net_input(norm, *qs), params, opt_state)
-        stopped = stopped | ((aux["approx_kl"] > args.target_kl) & (nu < 1))
+        stopped = stopped | ((kl_of(actor, aux) > args.target_kl) & (nu < 1))
         new = (eqx.apply_updates(params, updates), new_state)
         halted = (params, opt_state) if args.kl_stop == "both" else (eqx.apply_updates(params, q_only[0]), q_only[1])
         params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), halted, new)
@@ -742,7 +755,7 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     n = active.sum()
     stats = {k: jnp.sum(v * active) / jnp.maximum(n, 1) for k, v in aux.items()}
     actor = eqx.combine(params, static)  # approx_kl: KL(pi_theta_k || pi_theta) of the policy the phase returns
-    stats |= dict(approx_kl=ppo_loss(actor, *ppo_args)[1]["approx_kl"], policy_loss=loss[0], pi_iters=n)
+    stats |= dict(approx_kl=kl_of(actor, ppo_loss(actor, *ppo_args)[1]), policy_loss=loss[0], pi_iters=n)
     return actor, opt_state, stats
 
 

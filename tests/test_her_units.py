@@ -318,6 +318,44 @@ def test_approx_kl_is_that_of_the_policy_the_phase_returns():
         assert (int(st["pi_iters"]) < 10) == (target_kl == 0.01) and kl > 0
 
 
+def test_gaussian_kl_is_the_expectation_the_sample_on_d_estimates():
+    """gaussian_kl is KL(pi_theta_k || pi_theta): the mean of log pi_theta_k - log pi_theta over actions drawn from
+    pi_theta_k (a Monte Carlo of 20,000 per state), 0 for one policy, positive for two, sigma's change included."""
+    actor, _, _, x, *_ = setup_loss(5)
+    other = H.eqx.tree_at(lambda t: t.log_std, actor, actor.log_std + 0.1)
+    other = H.eqx.tree_at(lambda t: t.mean.layers[-1].bias, other, other.mean.layers[-1].bias + 0.05)
+    eps = jax.random.normal(jax.random.PRNGKey(6), (20_000, *x.shape[:1], AD)) * jnp.exp(actor.log_std)
+    a = actor(x)[None] + eps
+    mc = jnp.mean(jax.vmap(lambda a: actor.log_prob(x, a) - other.log_prob(x, a))(a))
+    np.testing.assert_allclose(float(H.gaussian_kl(actor, other, x)), float(mc), rtol=0.02)
+    assert float(H.gaussian_kl(actor, actor, x)) == 0.0 and float(H.gaussian_kl(actor, other, x)) > 0.005
+
+
+def test_the_exact_kl_stop_reads_no_action():
+    """--kl-estimate exact: with a zero learning signal the phase follows the Q term alone, so D's actions move
+    nothing but the sampled estimate; moved by 0.5, they change where the `sample` stop comes (after 13 steps, then
+    3) and not where the `exact` one does (8), and the KL logged is gaussian_kl of the policy returned.
+    Defect it fails on: the stop reading aux["approx_kl"] whatever --kl-estimate says."""
+
+    def phase(shift, estimate):
+        actor, critic, _, x, a, lp, adv, xq = setup_loss(4)
+        norm = (H.RunningStats.init(OD).params(), H.RunningStats.init(GD).params())
+        obs, goal = np.asarray(x[:, :OD]), np.asarray(x[:, OD:])
+        data = H.OnPolicyBatch(obs, goal, np.asarray(a) + shift, np.zeros(len(obs), np.float32))
+        q_obs, q_goal = np.repeat(obs[None, :32], 40, 0), np.repeat(goal[None, :32], 40, 0)
+        args = H.Args(action_l2=0.0, kl_estimate=estimate)  # policy-lr 3e-4, target-kl 0.01: the defaults
+        state = H.optax.adam(3e-4).init(H.eqx.filter(actor, H.eqx.is_array))
+        new, _, st = H.policy_phase(actor, (state, state), critic, norm, data, q_obs, q_goal, 0.5, 0.5, args)
+        return actor, new, st, H.net_input(norm, obs, goal)
+
+    n = {e: [int(phase(s, e)[2]["pi_iters"]) for s in (0.0, 0.5)] for e in ("sample", "exact")}
+    assert n["exact"][0] == n["exact"][1] and 0 < n["exact"][0] < 40, n
+    assert n["sample"][0] != n["sample"][1], n
+    actor, new, st, x = phase(0.5, "exact")
+    np.testing.assert_allclose(float(st["approx_kl"]), float(H.gaussian_kl(actor, new, x)), rtol=1e-5)
+    assert float(st["approx_kl"]) > 0.01
+
+
 def test_q_target_max_is_logged_before_the_clip():
     """losses/q_target_max shows where Q_w' runs away even while --clip-target (the default) holds the targets in
     [-1/(1-gamma), 0]. Defect it fails on: the max taken after the clip (0 in every row of every run)."""

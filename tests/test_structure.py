@@ -89,7 +89,8 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # 0 / 0 / -4: --kl-stop ppo refused with --mix sum (one shared Adam carried the halted PPO term on by momentum).
 # +3 / +3 / +3: --nu-end refused where the run ends before nu-hold-epochs (the annealing silently never began).
 # 0 / 0 / +1: the module docstring says what HER changes at nu = 0 (the goal normaliser's statistics).
-CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 915}
+# 0 / 0 / +13: --kl-estimate exact (gaussian_kl): the stop's sample on D's 100 mixture-drawn actions is that noisy.
+CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 928}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
