@@ -1,5 +1,6 @@
 """The diagnostics that read a ppgi_her.py run: benchmarks/critic_error.py (the off-policy critic against the returns
-of the mean action) and benchmarks/gripper_paths.py (Fig. 10's paths). Both load the policy and critic of a run whose
+of the mean action), benchmarks/kl_stop.py (the KL stop's sample against the exact KL) and benchmarks/gripper_paths.py
+(Fig. 10's paths). Both load the policy and critic of a run whose
 networks are not the thesis' sizes, critic_error.py reads a checkpoint as the saved model of the same step, its
 returns are discounted from each step on, and bad input is one line and exit code 2."""
 
@@ -16,6 +17,7 @@ from conftest import ROOT, TINY
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 import critic_error  # noqa: E402
 import gripper_paths  # noqa: E402
+import kl_stop  # noqa: E402
 
 import ppgi_her  # noqa: E402
 
@@ -66,6 +68,22 @@ def test_gripper_paths_draws_a_model_of_other_sizes(sized_run, tmp_path):
     assert out.is_file() and len(list(csv.DictReader(open(tmp_path / "paths_paths.csv")))) == 51
 
 
+def test_kl_stop_counts_the_steps_policy_phase_lets_through():
+    """policy_phase checks the KL of the policy it holds before each step: with the KL past the target after the
+    second step, two steps are let through (the policy returned is the first past it); never past, all of them."""
+    kl = np.array([[0.005, 0.001], [0.02, 0.002], [0.03, 0.003]])  # [step, draw]
+    assert kl_stop.first_past(kl, 0.01, 3).tolist() == [2, 3]
+
+
+def test_kl_stop_writes_a_row_per_policy_step(sized_run, tmp_path, capsys):
+    out = tmp_path / "ks.csv"
+    kl_stop.main([sized_run, "--draws", "2", "--out", str(out)])
+    rows = list(csv.DictReader(open(out)))
+    assert [r["step"] for r in rows] == ["1", "2", "3"] and rows[0]["global_step"] == "300"  # TINY: --pi-iters 3
+    assert all(float(r["exact_mean"]) >= 0 and np.isfinite(float(r["sample_mean"])) for r in rows)
+    assert "lets through, exact" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize(
     "args,message",
     [
@@ -81,3 +99,15 @@ def test_bad_input_is_one_line_and_exit_code_2(args, message, capsys, monkeypatc
         critic_error.main(args)
     assert e.value.code == 2
     assert capsys.readouterr().err == f"critic_error.py: error: {message}\n"
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [(["nowhere"], "nowhere is not a run folder"), ([".", "--draws", "1"], "--draws must be at least 2, got 1")],
+)
+def test_kl_stop_bad_input_is_one_line_and_exit_code_2(args, message, capsys, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        kl_stop.main(args)
+    assert e.value.code == 2
+    assert capsys.readouterr().err == f"kl_stop.py: error: {message}\n"
