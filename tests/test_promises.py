@@ -88,7 +88,11 @@ def test_a_second_sigint_stops_at_once_and_keeps_the_last_checkpoint(tmp_path):
     args = [*TINY["ppgi.py"], "--total-timesteps", "4000", "--critic-iters", "30000", "--checkpoint-every", "1"]
     proc = start("ppgi.py", args, tmp_path)
     wait_for_rows(tmp_path, 1, proc)
-    time.sleep(0.5)  # the first epoch's checkpoint is written; into the next round
+    ckpt = os.path.join(only_run(tmp_path), "checkpoint.ckpt")
+    while not os.path.exists(ckpt):  # the first epoch's checkpoint follows its row: on a slow machine, seconds later
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    time.sleep(0.2)  # into the next round
     os.killpg(proc.pid, signal.SIGINT)
     time.sleep(0.2)
     t = time.time()
@@ -99,7 +103,7 @@ def test_a_second_sigint_stops_at_once_and_keeps_the_last_checkpoint(tmp_path):
     run_dir = only_run(tmp_path)
     logged = [int(r["global_step"]) for r in rows(run_dir)]
     assert len(logged) < 20  # stopped inside the run, not at its end
-    saved = pickle.load(open(os.path.join(run_dir, "checkpoint.ckpt"), "rb"))  # the kept checkpoint, whole
+    saved = pickle.load(open(ckpt, "rb"))  # the kept checkpoint, whole
     assert saved["global_step"] in logged
 
 
