@@ -19,8 +19,6 @@ model, the shares of episodes that end at the goal, move the object (1 cm) and l
     python benchmarks/critic_error.py runs/<run>/ --episodes 100 --horizon 300 --out critic_error.csv
 """
 
-import argparse
-import csv
 import glob
 import os
 import pickle
@@ -31,7 +29,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from gripper_paths import UsageError, config_of, global_step_of  # noqa: E402
+from gripper_paths import Parser, UsageError, config_of, global_step_of, usage_errors, write_table  # noqa: E402
 
 COLUMNS = ["source", "global_step", "goal", "episodes", "states", "q_mean", "return_mean", "bias", "rmse", "corr"]
 
@@ -145,10 +143,6 @@ def measure(ph, actor, critic, obs_stats, goal_stats, cfg, n_episodes, horizon, 
 
 
 def parse(argv):
-    class Parser(argparse.ArgumentParser):
-        def error(self, message):
-            raise UsageError(message)
-
     p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("sources", nargs="+", help="ppgi_her.py run folders (their checkpoint) or model .eqx files")
     p.add_argument("--episodes", type=int, default=50, help="episodes per model (default %(default)s)")
@@ -165,7 +159,7 @@ def parse(argv):
 
 
 def main(argv=None):
-    try:
+    with usage_errors("critic_error.py"):
         args = parse(sys.argv[1:] if argv is None else argv)
         sources = [m for s in args.sources for m in (sorted(glob.glob(s)) if glob.has_magic(s) else [s])]
         if not sources:
@@ -185,14 +179,7 @@ def main(argv=None):
                 print(f"  {r['goal']:<24}{r['states']:>7}{values}{r['corr']:>7.3f}")
                 table.append(dict(source=source, global_step=step) | r)
         if args.out:
-            with open(args.out, "w", newline="") as f:
-                w = csv.DictWriter(f, COLUMNS)
-                w.writeheader()
-                w.writerows({k: (round(v, 5) if isinstance(v, float) else v) for k, v in r.items()} for r in table)
-            print(f"wrote {args.out}", file=sys.stderr)
-    except UsageError as e:
-        print(f"critic_error.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
+            write_table(args.out, table, COLUMNS, 5)
 
 
 if __name__ == "__main__":

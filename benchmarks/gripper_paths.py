@@ -17,6 +17,7 @@ the PNG and, beside it, a CSV of the paths (model, episode, t, gripper x y z, ob
 """
 
 import argparse
+import contextlib
 import csv
 import glob
 import json
@@ -31,6 +32,32 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 class UsageError(Exception):
     """Bad input: one line on stderr, exit code 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with its errors raised as UsageError, so that `usage_errors` prints them as one line."""
+
+    def error(self, message):
+        raise UsageError(message)
+
+
+@contextlib.contextmanager
+def usage_errors(script):
+    """The body of a benchmark tool's main: a UsageError inside is one line on stderr and exit code 2."""
+    try:
+        yield
+    except UsageError as e:
+        print(f"{script}: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def write_table(path, rows, columns=None, digits=None):
+    """rows (dicts) as a CSV at path, in `columns` (default: the first row's keys), floats rounded to `digits`."""
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, columns or list(rows[0]))
+        w.writeheader()
+        w.writerows({k: round(v, digits) if digits and isinstance(v, float) else v for k, v in r.items()} for r in rows)
+    print(f"wrote {path}", file=sys.stderr)
 
 
 def find_models(paths):
@@ -146,10 +173,6 @@ def draw(panels, out_png, title):
 
 
 def parse(argv):
-    class Parser(argparse.ArgumentParser):
-        def error(self, message):
-            raise UsageError(message)
-
     p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("models", nargs="*", help="model .eqx files, or folders holding them")
     p.add_argument("--sweep", help="take the models of this sweep.py experiment (e.g. fig10)")
@@ -172,7 +195,7 @@ def parse(argv):
 
 
 def main(argv=None):
-    try:
+    with usage_errors("gripper_paths.py"):
         args = parse(sys.argv[1:] if argv is None else argv)
         if args.sweep:
             import sweep  # noqa: PLC0415
@@ -235,15 +258,8 @@ def main(argv=None):
             f"Fig. 10: gripper and object paths in the x-y plane, {args.episodes} deterministic "
             f"episodes from env seed {args.seed}",
         )
-        out_csv = os.path.splitext(out)[0] + "_paths.csv"
-        with open(out_csv, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        print(f"wrote {out} and {out_csv}", file=sys.stderr)
-    except UsageError as e:
-        print(f"gripper_paths.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
+        print(f"wrote {out}", file=sys.stderr)
+        write_table(os.path.splitext(out)[0] + "_paths.csv", rows)
 
 
 if __name__ == "__main__":

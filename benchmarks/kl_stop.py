@@ -15,8 +15,6 @@ passes --target-kl (the step the stop would halt at).
     python benchmarks/kl_stop.py runs/<run>/ [--draws 30] [--out kl_stop.csv]
 """
 
-import argparse
-import csv
 import os
 import sys
 
@@ -26,7 +24,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from critic_error import load  # noqa: E402
-from gripper_paths import UsageError  # noqa: E402
+from gripper_paths import Parser, UsageError, usage_errors, write_table  # noqa: E402
 
 COLUMNS = ["source", "global_step", "step", "exact_mean", "exact_sd", "sample_mean", "sample_sd", "sample_below_0"]
 
@@ -88,10 +86,6 @@ def measure(ph, actor, critic, obs_stats, goal_stats, cfg, draws, seed):
 
 
 def parse(argv):
-    class Parser(argparse.ArgumentParser):
-        def error(self, message):
-            raise UsageError(message)
-
     p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("run", help="a ppgi_her.py run folder (its checkpoint)")
     p.add_argument("--draws", type=int, default=30, help="draws of D (default %(default)s)")
@@ -108,7 +102,7 @@ def parse(argv):
 
 
 def main(argv=None):
-    try:
+    with usage_errors("kl_stop.py"):
         args = parse(sys.argv[1:] if argv is None else argv)
         import ppgi_her as ph  # noqa: PLC0415
 
@@ -134,14 +128,7 @@ def main(argv=None):
                 f"  steps a stop at {target} lets through, {name}: median {np.median(let):.0f}, {let.min()}-{let.max()}"
             )
         if args.out:
-            with open(args.out, "w", newline="") as f:
-                w = csv.DictWriter(f, COLUMNS)
-                w.writeheader()
-                w.writerows({k: (round(v, 6) if isinstance(v, float) else v) for k, v in r.items()} for r in rows)
-            print(f"wrote {args.out}", file=sys.stderr)
-    except UsageError as e:
-        print(f"kl_stop.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
+            write_table(args.out, rows, COLUMNS, 6)
 
 
 if __name__ == "__main__":

@@ -85,29 +85,21 @@ def test_kl_stop_writes_a_row_per_policy_step(sized_run, tmp_path, capsys):
 
 
 @pytest.mark.parametrize(
-    "args,message",
+    "tool,args,message",
     [
-        (["nowhere"], "nowhere is neither a run folder nor a model .eqx"),
-        (["nowhere.eqx"], "no such model: nowhere.eqx"),
-        (["."], "no checkpoint.ckpt in . (see ppgi_her.py --checkpoint-every)"),
-        ([".", "--episodes", "0"], "--episodes must be positive, got 0"),
+        (critic_error, ["nowhere"], "nowhere is neither a run folder nor a model .eqx"),
+        (critic_error, ["nowhere.eqx"], "no such model: nowhere.eqx"),
+        (critic_error, ["."], "no checkpoint.ckpt in . (see ppgi_her.py --checkpoint-every)"),
+        (critic_error, [".", "--episodes", "0"], "--episodes must be positive, got 0"),
+        (kl_stop, ["nowhere"], "nowhere is not a run folder"),
+        (kl_stop, [".", "--draws", "1"], "--draws must be at least 2, got 1"),
+        (gripper_paths, [], "give either model paths or --sweep EXPERIMENT"),
+        (gripper_paths, ["nowhere"], "no such model or folder: nowhere"),
     ],
 )
-def test_bad_input_is_one_line_and_exit_code_2(args, message, capsys, monkeypatch, tmp_path):
+def test_bad_input_is_one_line_and_exit_code_2(tool, args, message, capsys, monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as e:
-        critic_error.main(args)
+        tool.main(args)
     assert e.value.code == 2
-    assert capsys.readouterr().err == f"critic_error.py: error: {message}\n"
-
-
-@pytest.mark.parametrize(
-    "args,message",
-    [(["nowhere"], "nowhere is not a run folder"), ([".", "--draws", "1"], "--draws must be at least 2, got 1")],
-)
-def test_kl_stop_bad_input_is_one_line_and_exit_code_2(args, message, capsys, monkeypatch, tmp_path):
-    monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit) as e:
-        kl_stop.main(args)
-    assert e.value.code == 2
-    assert capsys.readouterr().err == f"kl_stop.py: error: {message}\n"
+    assert capsys.readouterr().err == f"{os.path.basename(tool.__file__)}: error: {message}\n"
