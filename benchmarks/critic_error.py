@@ -167,6 +167,9 @@ def main(argv=None):
         import ppgi_her as ph  # noqa: PLC0415
 
         loaded = [(s, *load(ph, s)) for s in sources]  # every source read before anything is played
+        for source, cfg, *_ in loaded:
+            if cfg["gamma"] >= 1:  # the truncated sums' bound, gamma^(H+1) / (1 - gamma), is then infinite
+                raise UsageError(f"{source}: a run with --gamma {cfg['gamma']}: the returns are compared discounted")
         table = []
         for source, cfg, step, *model in loaded:
             rows, shares, bound = measure(ph, *model, cfg, args.episodes, args.horizon, args.seed)

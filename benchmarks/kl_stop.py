@@ -1,21 +1,26 @@
 """What the KL stop of hindsight PPGI's policy phase reads: the sampled estimate on D against the exact KL, along the
-policy's steps from a run's checkpoint.
+policy phase's steps from a run's checkpoint.
 
 The policy phase (Alg. 2 lines 20-21) stops once KL(pi_theta_k || pi_theta) passes --target-kl. At the defaults
 (`--kl-estimate sample`, the original HER code's rule) it reads mean(log pi_theta_k(a) - log pi_theta(a)) over D's
 E * T actions, which `--strong-exploration` draws from App. A.5's mixture (uniform with probability random-eps, else
 N(mu, noise-eps^2)), not from pi_theta_k. `--kl-estimate exact` reads the two Gaussians' KL in closed form at D's
-states (`gaussian_kl`), which no action moves. This script loads a checkpoint's policy, critic and normaliser, draws
-D many times (E episodes of the behaviour policy each, from an env seeded apart from training's), takes pi_iters
-Adam steps of the Q term alone from theta_k (nu = 1's direction; Q-term states: the D's pooled, as B is not in the
-checkpoint) and, after each step, reads both values on every D. Printed: their mean and spread over the draws after
-1, 2, 4, ... steps, the share of draws where the sample reads below 0 (a KL cannot), and the step at which each first
-passes --target-kl (the step the stop would halt at).
+states (`gaussian_kl`), which no action moves. This script loads a checkpoint's Learner (policy, critic, value and
+their Adam states, the normaliser) and B, then draws D many times (E episodes of the behaviour policy each, from an
+env seeded apart from training's) and, from each, takes the policy phase's pi_iters steps as `policy_phase` takes them
+(Eq. 36 at the run's nu, the advantages of V_u, M fresh states from B per step, the checkpoint's Adam moments) but
+without its stop, reading both KLs after each step. Printed: their mean and spread over the draws after 1, 2, 4, ...
+steps, the share of draws where the sample reads below 0 (a KL cannot), and the steps a stop at --target-kl lets
+through on each. What differs from a training cycle: the critic and the normaliser are the checkpoint's, not updated
+on this D first.
 
     python benchmarks/kl_stop.py runs/<run>/ [--draws 30] [--out kl_stop.csv]
 """
 
+import dataclasses
+import functools
 import os
+import pickle
 import sys
 
 import numpy as np
@@ -23,8 +28,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from critic_error import load  # noqa: E402
-from gripper_paths import Parser, UsageError, usage_errors, write_table  # noqa: E402
+from gripper_paths import Parser, UsageError, config_of, usage_errors, write_table  # noqa: E402
 
 COLUMNS = ["source", "global_step", "step", "exact_mean", "exact_sd", "sample_mean", "sample_sd", "sample_below_0"]
 
@@ -36,53 +40,119 @@ def first_past(kl, target, n_steps):
     return np.where(past.any(0), past.argmax(0) + 1, n_steps)
 
 
-def measure(ph, actor, critic, obs_stats, goal_stats, cfg, draws, seed):
-    """(exact, sample), each [pi_iters, draws]: both KLs of pi_theta_j against pi_theta_k after j + 1 Q-term steps."""
+def load(ph, run):
+    """The run's Args, the checkpoint's step, Learner and B, in the structures train() builds."""
     import equinox as eqx  # noqa: PLC0415
     import gymnasium as gym  # noqa: PLC0415
     import jax  # noqa: PLC0415
+    import optax  # noqa: PLC0415
+
+    ckpt = os.path.join(run, "checkpoint.ckpt")
+    if not os.path.isfile(ckpt):
+        raise UsageError(f"no checkpoint.ckpt in {run} (see ppgi_her.py --checkpoint-every)")
+    cfg, names = config_of(ckpt), [f.name for f in dataclasses.fields(ph.Args)]
+    if missing := [n for n in names if n not in cfg]:
+        raise UsageError(f"{run}: its config.json predates --{missing[0].replace('_', '-')}: rerun with this version")
+    try:
+        a = ph.Args(**{n: cfg[n] for n in names})
+        a = dataclasses.replace(a, env_id=ph.resolve_env_id(a.env_id))  # an older run's config may name -v2
+    except ph.UsageError as e:
+        raise UsageError(f"{run}: {e}") from None
+    env, T = ph.make_env(a.env_id)(), gym.spec(a.env_id).max_episode_steps
+    (obs_dim, goal_dim), act_dim = ph.env_dims(env.observation_space), env.action_space.shape[0]
+    sizes = (a.critic_width, a.critic_depth), (a.policy_width, a.policy_depth)
+    actor, critic, value = ph.build_models(obs_dim, goal_dim, act_dim, a.policy_std, jax.random.PRNGKey(0), *sizes)
+    init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # as train() builds the Learner
+    actor_opt = init(a.policy_lr, actor) if a.mix == "sum" else (init(a.policy_lr, actor),) * 2
+    stats = ph.RunningStats.init(obs_dim), ph.RunningStats.init(goal_dim)
+    like = ph.Learner(actor, critic, critic, value, actor_opt, init(a.critic_lr, critic), init(a.vf_lr, value), *stats)
+    like = like, ph.buffer_init(a.buffer_size // T, T, obs_dim, goal_dim, act_dim)
+    try:
+        with open(ckpt, "rb") as f:
+            state = pickle.load(f)
+        return a, state["global_step"], *ph.put_arrays(state["arrays"], like)
+    except ph.UsageError as e:
+        raise UsageError(f"{ckpt}: {e}") from None
+    except Exception as e:
+        raise UsageError(f"cannot read {ckpt}: {type(e).__name__}: {e}".splitlines()[0]) from None
+
+
+def policy_steps(ph, L, norm, data, q, nu, a):
+    """policy_phase's steps (Eq. 36, --mix as the run's) from L's policy and Adam state, with no stop: after each,
+    [exact, sample] KL(pi_theta_k || pi_theta_j), the values `--kl-estimate exact` and `sample` stop on."""
+    x = ph.net_input(norm, data.obs, data.goal)
+    logp_old = L.actor.log_prob(x, data.action)
+    ppo_args = (
+        x,
+        data.action,
+        logp_old,
+        data.learning_signal,
+        nu,
+        a.clip_coef,
+        ph.ppo_weight(logp_old, data.behaviour_logp),
+    )
+    actor, state, kls = L.actor, L.actor_opt, []
+    for xq in (ph.net_input(norm, o, g) for o, g in zip(q.obs, q.goal, strict=True)):
+        actor, state = jitted(step)(a, actor, state, L.critic, xq, ppo_args)
+        kls.append([ph.gaussian_kl(L.actor, actor, x), ph.ppo_loss(actor, *ppo_args)[1]["approx_kl"]])
+    return np.array(kls, np.float64)
+
+
+@functools.cache
+def jitted(fn):
+    import equinox as eqx  # noqa: PLC0415
+
+    return eqx.filter_jit(fn)
+
+
+def step(a, actor, state, critic, xq, ppo_args):
+    """One of policy_phase's steps, as its `summed` / `mixed` take it (b = nu, as without the control variate)."""
+    import equinox as eqx  # noqa: PLC0415
     import jax.numpy as jnp  # noqa: PLC0415
     import optax  # noqa: PLC0415
 
-    env_id, E = cfg["env_id"], cfg["episodes_per_cycle"]
-    T = gym.spec(env_id).max_episode_steps
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id)] * E, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    rng, explore = np.random.default_rng(seed), (cfg["random_eps"], cfg["noise_eps"])
-    norm = (obs_stats.params(), goal_stats.params())
+    import ppgi_her as ph  # noqa: PLC0415
+
+    opt, params, nu = optax.adam(a.policy_lr), eqx.filter(actor, eqx.is_array), ppo_args[4]
+    no_std = lambda g: g if a.learn_std else eqx.tree_at(lambda t: t.log_std, g, replace_fn=jnp.zeros_like)
+    if a.mix == "sum":
+        sum_args = (*ppo_args[:4], xq, nu, nu, a.clip_coef, a.action_l2, ppo_args[6])
+        g, _ = eqx.filter_grad(ph.policy_loss, has_aux=True)(actor, critic, *sum_args)
+        updates, state = opt.update(no_std(g), state, params)
+    else:
+        g_ppo, _ = eqx.filter_grad(ph.ppo_loss, has_aux=True)(actor, *ppo_args)
+        g_q, _ = eqx.filter_grad(ph.q_loss, has_aux=True)(actor, critic, xq, a.action_l2)
+        updates, state, _ = ph.mixed_update(opt, state, params, no_std(g_ppo), no_std(g_q), nu, nu)
+    return eqx.apply_updates(actor, updates), state
+
+
+def measure(ph, a, global_step, L, buf, draws, seed):
+    """(exact, sample), each [pi_iters, draws]: both KLs of pi_theta_j against pi_theta_k after j + 1 steps."""
+    import gymnasium as gym  # noqa: PLC0415
+    import jax.numpy as jnp  # noqa: PLC0415
+
+    E, T = a.episodes_per_cycle, gym.spec(a.env_id).max_episode_steps
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(a.env_id)] * E, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    rng, explore = np.random.default_rng(seed), (a.random_eps, a.noise_eps) if a.strong_exploration else None
+    norm, space = (L.obs_stats.params(), L.goal_stats.params()), envs.single_action_space
+    nu = jnp.asarray(ph.nu_at(global_step // (E * T) // a.cycles_per_epoch, a), jnp.float32)  # the next cycle's
+    future_p = 1 - 1 / (1 + a.her_k) if a.her else 0.0
+    out = []
     try:
         envs.reset(seed=seed)
-        policy = ph.make_policy(
-            actor, norm, rng, envs.single_action_space, explore if cfg["strong_exploration"] else None
-        )
-        sets = []
-        for _ in range(draws):  # D, as one cycle collects it (Alg. 2 line 8)
-            ep = ph.run_episodes(envs, policy, E, T)
-            x = ph.net_input(
-                norm, jnp.asarray(ep.obs[:, :-1].reshape(E * T, -1)), jnp.asarray(np.repeat(ep.goal, T, 0))
-            )
-            sets.append((x, jnp.asarray(ep.action.reshape(E * T, -1))))
+        for _ in range(draws):  # D, as one cycle collects it (Alg. 2 line 8), and what lines 12-21 make of it
+            ep = ph.run_episodes(envs, ph.make_policy(L.actor, norm, rng, space, explore), E, T)
+            adv, _ = ph.advantages(L.value, norm, ep.obs, ep.goal, ep.reward, a.gamma, a.gae_lambda)
+            obs, goal, act = ep.obs[:, :-1].reshape(E * T, -1), np.repeat(ep.goal, T, 0), ep.action.reshape(E * T, -1)
+            decoupled = a.ppo_correction == "decoupled"
+            logp_b = ph.behaviour_logp(L.actor, norm, obs, goal, act, space, explore) if decoupled else None
+            data = ph.OnPolicyBatch(obs, goal, act, adv.T.reshape(-1), logp_b)
+            q = ph.sample_batches(buf, rng, a.pi_iters, a.batch_size, future_p, recent=a.eta == "recent")
+            out.append(policy_steps(ph, L, norm, data, q, nu, a))
     finally:
         envs.close()
-    xq = jnp.concatenate([x for x, _ in sets])
-    params, static = eqx.partition(actor, eqx.is_array)
-    opt = optax.adam(cfg["policy_lr"])
-    state = opt.init(params)
-
-    @jax.jit
-    def step(params, state):  # one Adam step of the Q term (q_loss), sigma untouched as in policy_phase
-        g = eqx.filter_grad(lambda a: ph.q_loss(a, critic, xq, cfg["action_l2"])[0])(eqx.combine(params, static))
-        g = eqx.tree_at(lambda t: t.log_std, g, replace_fn=jnp.zeros_like)
-        updates, state = opt.update(g, state, params)
-        return optax.apply_updates(params, updates), state
-
-    logp_k = [actor.log_prob(x, a) for x, a in sets]
-    exact, sample = [], []
-    for _ in range(cfg["pi_iters"]):
-        params, state = step(params, state)
-        new = eqx.combine(params, static)
-        exact.append([float(ph.gaussian_kl(actor, new, x)) for x, _ in sets])
-        sample.append([float(jnp.mean(lp - new.log_prob(x, a))) for (x, a), lp in zip(sets, logp_k, strict=True)])
-    return np.array(exact), np.array(sample)
+    kls = np.stack(out, -1)  # [pi_iters, 2, draws]
+    return kls[:, 0], kls[:, 1]
 
 
 def parse(argv):
@@ -106,11 +176,11 @@ def main(argv=None):
         args = parse(sys.argv[1:] if argv is None else argv)
         import ppgi_her as ph  # noqa: PLC0415
 
-        cfg, step, *model = load(ph, args.run)
-        exact, sample = measure(ph, *model, cfg, args.draws, args.seed)
-        n, target = len(exact), cfg["target_kl"]
-        sigma = float(np.exp(np.asarray(model[0].log_std)).mean())
-        print(f"{args.run}: {cfg['env_id']}, {step:,} steps, sigma {sigma:.3f}, {args.draws} draws of D")
+        a, step, L, buf = load(ph, args.run)
+        exact, sample = measure(ph, a, step, L, buf, args.draws, args.seed)
+        n, target = len(exact), a.target_kl
+        sigma = float(np.exp(np.asarray(L.actor.log_std)).mean())
+        print(f"{args.run}: {a.env_id}, {step:,} steps, sigma {sigma:.3f}, {args.draws} draws of D")
         rows = []
         for j in range(n):
             rows.append(dict(source=args.run, global_step=step, step=j + 1, exact_mean=exact[j].mean()))

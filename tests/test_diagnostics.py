@@ -1,15 +1,17 @@
 """The diagnostics that read a ppgi_her.py run: benchmarks/critic_error.py (the off-policy critic against the returns
 of the mean action), benchmarks/kl_stop.py (the KL stop's sample against the exact KL) and benchmarks/gripper_paths.py
-(Fig. 10's paths). Both load the policy and critic of a run whose
+(Fig. 10's paths). All three load the policy and critic of a run whose
 networks are not the thesis' sizes, critic_error.py reads a checkpoint as the saved model of the same step, its
 returns are discounted from each step on, and bad input is one line and exit code 2."""
 
 import csv
+import dataclasses
 import glob
 import os
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import ROOT, TINY
@@ -73,6 +75,22 @@ def test_kl_stop_counts_the_steps_policy_phase_lets_through():
     second step, two steps are let through (the policy returned is the first past it); never past, all of them."""
     kl = np.array([[0.005, 0.001], [0.02, 0.002], [0.03, 0.003]])  # [step, draw]
     assert kl_stop.first_past(kl, 0.01, 3).tolist() == [2, 3]
+
+
+def test_kl_stop_steps_as_policy_phase_does(sized_run):
+    """Without a stop, the tool's steps from the checkpoint end where policy_phase's do on the same D and M states:
+    from the checkpoint's Adam moments, the Q term's step weighted by nu. A fresh Adam, or b = 1, ends elsewhere."""
+    a, _, L, buf = kl_stop.load(ppgi_her, sized_run)
+    a = dataclasses.replace(a, target_kl=1e9)  # never past: all pi_iters steps
+    rng, norm, T = np.random.default_rng(0), (L.obs_stats.params(), L.goal_stats.params()), 50
+    obs, goal = buf.obs[:2, :-1].reshape(2 * T, -1), buf.g[:2].reshape(2 * T, -1)
+    data = ppgi_her.OnPolicyBatch(obs, goal, buf.actions[:2].reshape(2 * T, -1), rng.normal(size=2 * T).astype("f4"))
+    q, nu = ppgi_her.sample_batches(buf, rng, a.pi_iters, 64, 0.8), jnp.float32(0.8)
+    kls = kl_stop.policy_steps(ppgi_her, L, norm, data, q, nu, a)
+    actor, _, stats = ppgi_her.policy_phase(L.actor, L.actor_opt, L.critic, norm, data, q.obs, q.goal, nu, nu, a)
+    assert kls.shape == (a.pi_iters, 2) and int(stats["pi_iters"]) == a.pi_iters
+    exact = ppgi_her.gaussian_kl(L.actor, actor, ppgi_her.net_input(norm, obs, goal))
+    np.testing.assert_allclose(kls[-1], [exact, stats["approx_kl"]], rtol=1e-4)  # a.kl_estimate: sample
 
 
 def test_kl_stop_writes_a_row_per_policy_step(sized_run, tmp_path, capsys):
