@@ -82,8 +82,7 @@ class Args:
     # Sec. 5.3, 6.3, App. A.3 and its code: also no target clip, action penalty or strong exploration, 10-episode
     # evaluations every 16 (FetchReach 10) cycles. Without it the defaults are those measured on FetchPush (README).
     thesis_settings: bool = False
-    """the thesis' settings as the defaults (50-episode cycles, batch 4096, --mix sum, a trained sigma, 4M steps;
-    FetchReach batch 1024, 2M steps)"""
+    """the thesis' settings as defaults (50-episode cycles, batch 4096, --mix sum, trained sigma, 4M steps; Reach 2M)"""
 
     # Algorithm 2 / Sec. 5.3
     nu: Annotated[float | None, unset("FLOAT", "per task")] = None
@@ -206,8 +205,7 @@ def resolve_args(args: Args) -> Args:
     env_id = resolve_env_id(args.env_id)
     reach, E, T = env_id.startswith("FetchReach"), args.episodes_per_cycle, gym.spec(env_id).max_episode_steps
     num_envs = args.num_envs or max(d for d in range(1, min(E, os.cpu_count() or 1) + 1) if E % d == 0)
-    if args.thesis_settings:  # batch: 4 MPI workers x 256 / 1024; epochs of 10 / 16 cycles; 100 epochs (Sec. 6.3.3)
-        # (FetchReach's budget is not in the text: 2M steps, 80 of its epochs)
+    if args.thesis_settings:  # batch: 4 MPI workers x 256 / 1024; epochs of 10 / 16 cycles; 100 (Reach 80), Sec. 6.3.3
         batch_size, cycles, total = (1024, 10, 2_000_000) if reach else (4096, 16, 4_000_000)
     else:  # an evaluation every 2k / 10k steps
         batch_size, cycles, total = 1024, (2000 if reach else 10_000) // (E * T) or 1, (20_000 if reach else 600_000)

@@ -51,10 +51,11 @@ def load(ph, run):
     if not os.path.isfile(ckpt):
         raise UsageError(f"no checkpoint.ckpt in {run} (see ppgi_her.py --checkpoint-every)")
     cfg, names = config_of(ckpt), [f.name for f in dataclasses.fields(ph.Args)]
-    if missing := [n for n in names if n not in cfg]:
-        raise UsageError(f"{run}: its config.json predates --{missing[0].replace('_', '-')}: rerun with this version")
+    if missing := [n for n in names if n not in cfg]:  # a flag added later keeps the behaviour before it by default
+        flags = ", ".join("--" + n.replace("_", "-") for n in missing)
+        print(f"notice: {run} predates {flags}: the default{'s' * (len(missing) > 1)} taken", file=sys.stderr)
     try:
-        a = ph.Args(**{n: cfg[n] for n in names})
+        a = ph.Args(**{n: cfg[n] for n in names if n in cfg})
         a = dataclasses.replace(a, env_id=ph.resolve_env_id(a.env_id))  # an older run's config may name -v2
     except ph.UsageError as e:
         raise UsageError(f"{run}: {e}") from None

@@ -7,7 +7,9 @@ returns are discounted from each step on, and bad input is one line and exit cod
 import csv
 import dataclasses
 import glob
+import json
 import os
+import shutil
 import sys
 
 import jax
@@ -91,6 +93,16 @@ def test_kl_stop_steps_as_policy_phase_does(sized_run):
     assert kls.shape == (a.pi_iters, 2) and int(stats["pi_iters"]) == a.pi_iters
     exact = ppgi_her.gaussian_kl(L.actor, actor, ppgi_her.net_input(norm, obs, goal))
     np.testing.assert_allclose(kls[-1], [exact, stats["approx_kl"]], rtol=1e-4)  # a.kl_estimate: sample
+
+
+def test_kl_stop_reads_a_run_from_before_a_flag_at_its_default(sized_run, tmp_path, capsys):
+    run = shutil.copytree(sized_run, tmp_path / "old")
+    cfg = json.load(open(run / "config.json"))
+    del cfg["kl_estimate"]  # a run made before --kl-estimate existed
+    json.dump(cfg, open(run / "config.json", "w"))
+    a, step, *_ = kl_stop.load(ppgi_her, str(run))
+    assert a.kl_estimate == "sample" and step == 300
+    assert capsys.readouterr().err == f"notice: {run} predates --kl-estimate: the default taken\n"
 
 
 def test_kl_stop_writes_a_row_per_policy_step(sized_run, tmp_path, capsys):
