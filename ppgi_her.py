@@ -57,7 +57,7 @@ class Args:
     env_id: str = "FetchPush-v4"
     """a gymnasium-robotics goal task: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide (-v2/-v3 run as -v4)"""
     total_timesteps: Annotated[int | None, unset("INT", "per task")] = None
-    """total env steps, rounded down to whole cycles; default 600k, FetchReach 20k (--thesis-settings: 4M, 2M)"""
+    """total env steps, rounded down to whole cycles: 600k, Reach 20k, PickAndPlace 1M, Slide 2M (thesis: 4M; 2M)"""
     num_envs: Annotated[int | None, unset("INT", "per CPU count")] = None
     """env processes stepped in parallel: the largest divisor of episodes-per-cycle <= the CPU count"""
     save_model: bool = False
@@ -101,8 +101,8 @@ class Args:
     """relabel the replay buffer with hindsight goals (Alg. 1, future strategy); --no-her for Fig. 8b"""
     her_k: int = 8
     """future goals per transition K: a sampled transition is relabelled with probability 1 - 1/(1+K)"""
-    gamma: float = 0.99
-    """discount factor"""
+    gamma: Annotated[float | None, unset("FLOAT", "per task")] = None
+    """discount factor: 0.99 (the thesis), FetchPickAndPlace and FetchSlide 0.98 (DDPG + HER's)"""
     gae_lambda: float = 0.95
     """GAE lambda (thesis A.3; the original HER code used 0.97)"""
     episodes_per_cycle: int = 2
@@ -147,10 +147,10 @@ class Args:
     """full-batch V steps per cycle (the original HER code used 40; Appendix A.3 says 80)"""
     policy_std: float = 0.4
     """initial std of the Gaussian policy (Sec. 6.3.3 found 0.4 best; the original code started at exp(-0.9))"""
-    critic_width: int = 100
-    """hidden units per layer of the off-policy critic Q_w (the thesis 100; DDPG+HER 256, TQC 512)"""
-    critic_depth: int = 2
-    """hidden layers of Q_w (the thesis 2; DDPG+HER and TQC 3)"""
+    critic_width: Annotated[int | None, unset("INT", "per task")] = None
+    """hidden units per layer of the off-policy critic Q_w: 100 (the thesis), PickAndPlace and Slide 256 (DDPG+HER's)"""
+    critic_depth: Annotated[int | None, unset("INT", "per task")] = None
+    """hidden layers of Q_w: 2 (the thesis), FetchPickAndPlace and FetchSlide 3 (DDPG+HER's)"""
     policy_width: int = 64
     """hidden units per layer of the policy's tanh mean network (the thesis 64; DDPG+HER 256, TQC 512)"""
     policy_depth: int = 2
@@ -163,10 +163,10 @@ class Args:
     """standardise the networks' inputs by running mean and std (App. A.4); --no-normalise is Fig. 15's ablation"""
     strong_exploration: bool = True
     """Appendix A.5: with probability --random-eps a uniform random action, else a Gaussian sample, std --noise-eps"""
-    random_eps: float = 0.2
-    """with --strong-exploration: App. A.5's uniform share (0.2; HER's baselines code and DDPG + HER: 0.3)"""
-    noise_eps: float = 0.6
-    """with --strong-exploration: App. A.5's Gaussian std about mu (0.6; HER's baselines and DDPG + HER: 0.2)"""
+    random_eps: Annotated[float | None, unset("FLOAT", "per task")] = None
+    """with --strong-exploration, the uniform share: 0.2 (App. A.5), PickAndPlace and Slide 0.3 (DDPG + HER's)"""
+    noise_eps: Annotated[float | None, unset("FLOAT", "per task")] = None
+    """with --strong-exploration, the Gaussian std about mu: 0.6 (App. A.5), PickAndPlace and Slide 0.2 (DDPG+HER's)"""
     n_eval_episodes: int = 50
     """evaluation episodes with the deterministic mean action, every epoch and at the end (thesis: 10)"""
 
@@ -200,18 +200,30 @@ def cli_defaults(argv) -> Args:
     return replace(Args(), **THESIS_SETTINGS) if "--thesis-settings" in argv else Args()
 
 
+# Q_w's size, gamma and App. A.5's exploration: the thesis' on FetchReach and FetchPush, DDPG + HER's on PickAndPlace
+# and Slide, where with the thesis' PickAndPlace only pushes (best 0.54 in 600k steps) and Slide learns nothing (0.10);
+# budgets that their published curves need. --thesis-settings keeps the thesis' values on every task.
+THESIS_TASK = dict(critic_width=100, critic_depth=2, gamma=0.99, random_eps=0.2, noise_eps=0.6)
+HARD_TASK = dict(critic_width=256, critic_depth=3, gamma=0.98, random_eps=0.3, noise_eps=0.2)
+BUDGETS = dict(FetchReach=20_000, FetchPickAndPlace=1_000_000, FetchSlide=2_000_000)  # the others 600k
+
+
 def resolve_args(args: Args) -> Args:
     """The env id that runs, the per-task defaults (Sec. 6.3) and the checks that need the task."""
     env_id = resolve_env_id(args.env_id)
     reach, E, T = env_id.startswith("FetchReach"), args.episodes_per_cycle, gym.spec(env_id).max_episode_steps
+    hard = env_id.startswith(("FetchPickAndPlace", "FetchSlide")) and not args.thesis_settings
     num_envs = args.num_envs or max(d for d in range(1, min(E, os.cpu_count() or 1) + 1) if E % d == 0)
     if args.thesis_settings:  # batch: 4 MPI workers x 256 / 1024; epochs of 10 / 16 cycles; 100 (Reach 80), Sec. 6.3.3
         batch_size, cycles, total = (1024, 10, 2_000_000) if reach else (4096, 16, 4_000_000)
     else:  # an evaluation every 2k / 10k steps
-        batch_size, cycles, total = 1024, (2000 if reach else 10_000) // (E * T) or 1, (20_000 if reach else 600_000)
+        batch_size, cycles = 1024, (2000 if reach else 10_000) // (E * T) or 1
+        total = BUDGETS.get(env_id.split("-")[0], 600_000)
     total = args.total_timesteps or total
+    task = {k: getattr(args, k) for k in THESIS_TASK}  # as given; the task's values where not
+    task |= {k: v for k, v in (HARD_TASK if hard else THESIS_TASK).items() if task[k] is None}
     for bad, msg in [
-        (args.clip_target and args.gamma >= 1, "--clip-target needs --gamma below 1"),
+        (args.clip_target and task["gamma"] >= 1, "--clip-target needs --gamma below 1"),
         (args.kl_stop == "ppo" and args.mix == "sum", "--kl-stop ppo needs --mix update: an Adam per term"),
         (E % num_envs, f"--episodes-per-cycle ({E}) must be a multiple of --num-envs ({num_envs})"),
         (total < E * T, f"--total-timesteps {total} is below one cycle ({E * T} steps)"),
@@ -219,7 +231,7 @@ def resolve_args(args: Args) -> Args:
     ]:
         if bad:
             raise UsageError(msg)
-    defaults = dict(batch_size=args.batch_size or batch_size, cycles_per_epoch=args.cycles_per_epoch or cycles)
+    defaults = dict(batch_size=args.batch_size or batch_size, cycles_per_epoch=args.cycles_per_epoch or cycles, **task)
     defaults |= dict(total_timesteps=total, nu=(0.4 if reach else 0.8) if args.nu is None else args.nu)  # Fig. 8a, 12
     epochs = total // (E * T * defaults["cycles_per_epoch"])  # Sec. 6.3.5's schedule: hold 40%, then a step every 10%
     hold, every = (400, 100) if args.thesis_settings else (round(0.4 * epochs), max(1, round(0.1 * epochs)))

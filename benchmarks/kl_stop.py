@@ -55,7 +55,8 @@ def load(ph, run):
         flags = ", ".join("--" + n.replace("_", "-") for n in missing)
         print(f"notice: {run} predates {flags}: the default{'s' * (len(missing) > 1)} taken", file=sys.stderr)
     try:
-        a = ph.Args(**{n: cfg[n] for n in names if n in cfg})
+        # a run from before Q_w's size was a flag ran the thesis' 100 x 2, on every task
+        a = ph.Args(**ph.THESIS_TASK | {n: cfg[n] for n in names if n in cfg})
         a = dataclasses.replace(a, env_id=ph.resolve_env_id(a.env_id))  # an older run's config may name -v2
     except ph.UsageError as e:
         raise UsageError(f"{run}: {e}") from None

@@ -367,7 +367,7 @@ def test_q_target_max_is_logged_before_the_clip():
     batches = H.Transition(z(OD), z(GD), z(AD), -np.ones((3, 16), np.float32), z(OD))
     norm = (H.RunningStats.init(OD).params(), H.RunningStats.init(GD).params())
     opt_state = H.optax.adam(1e-3).init(H.eqx.filter(critic, H.eqx.is_array))
-    *_, stats = H.critic_phase(critic, runaway, opt_state, actor, norm, batches, H.Args())
+    *_, stats = H.critic_phase(critic, runaway, opt_state, actor, norm, batches, H.resolve_args(H.Args()))
     assert float(stats["q_target_max"]) > 5 and float(stats["q_target_mean"]) <= 0
 
 
@@ -384,6 +384,22 @@ def test_nu_annealing_at_the_defaults_ends_within_the_budget():
     assert (thesis.nu_hold_epochs, thesis.nu_step_every) == (400, 100)
     own = H.resolve_args(H.Args(env_id="FetchPush-v4", nu_end=0.0, nu_hold_epochs=3, nu_step_every=2))
     assert (own.nu_hold_epochs, own.nu_step_every) == (3, 2)  # given flags win
+
+
+def test_the_hard_tasks_take_ddpg_hers_critic_gamma_and_exploration_and_given_flags_win():
+    """FetchPickAndPlace and FetchSlide default to DDPG + HER's Q_w (3 x 256), gamma 0.98 and exploration (0.3, 0.2)
+    over 1M / 2M steps; FetchPush keeps the thesis' (2 x 100, 0.99, App. A.5's 0.2, 0.6); --thesis-settings keeps the
+    thesis' on every task, and a flag given wins over either."""
+    keys = ("critic_width", "critic_depth", "gamma", "random_eps", "noise_eps", "total_timesteps")
+    got = lambda a: tuple(getattr(H.resolve_args(a), k) for k in keys)
+    assert got(H.Args(env_id="FetchPush-v4")) == (100, 2, 0.99, 0.2, 0.6, 600_000)
+    assert got(H.Args(env_id="FetchPickAndPlace-v4")) == (256, 3, 0.98, 0.3, 0.2, 1_000_000)
+    assert got(H.Args(env_id="FetchSlide-v4")) == (256, 3, 0.98, 0.3, 0.2, 2_000_000)
+    thesis = H.replace(H.cli_defaults(["--thesis-settings"]), env_id="FetchSlide-v4")
+    assert got(thesis) == (100, 2, 0.99, 0.2, 0.6, 4_000_000)
+    given = dict(critic_width=64, critic_depth=1, gamma=0.95, random_eps=0.0, noise_eps=0.1, total_timesteps=5000)
+    for env_id in ("FetchPush-v4", "FetchSlide-v4"):
+        assert got(H.Args(env_id=env_id, **given)) == tuple(given.values())
 
 
 def test_an_nu_end_the_run_never_reaches_is_refused():

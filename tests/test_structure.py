@@ -90,7 +90,9 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # +3 / +3 / +3: --nu-end refused where the run ends before nu-hold-epochs (the annealing silently never began).
 # 0 / 0 / +1: the module docstring says what HER changes at nu = 0 (the goal normaliser's statistics).
 # 0 / 0 / +13: --kl-estimate exact (gaussian_kl): the stop's sample on D's 100 mixture-drawn actions is that noisy.
-CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 928}
+# 0 / 0 / +12: FetchPickAndPlace and FetchSlide default to DDPG + HER's critic, gamma and exploration (THESIS_TASK,
+# HARD_TASK, BUDGETS): with the thesis' values neither learned to pick or slide.
+CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 940}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
