@@ -102,7 +102,7 @@ class Args:
     her_k: int = 8
     """future goals per transition K: a sampled transition is relabelled with probability 1 - 1/(1+K)"""
     gamma: Annotated[float | None, unset("FLOAT", "per task")] = None
-    """discount factor: 0.99 (the thesis), FetchPickAndPlace and FetchSlide 0.98 (DDPG + HER's)"""
+    """discount: 0.99 (the thesis); PickAndPlace, Slide 0.98 (DDPG+HER's: the thesis' values learn neither task)"""
     gae_lambda: float = 0.95
     """GAE lambda (thesis A.3; the original HER code used 0.97)"""
     episodes_per_cycle: int = 2
@@ -148,9 +148,9 @@ class Args:
     policy_std: float = 0.4
     """initial std of the Gaussian policy (Sec. 6.3.3 found 0.4 best; the original code started at exp(-0.9))"""
     critic_width: Annotated[int | None, unset("INT", "per task")] = None
-    """hidden units per layer of the off-policy critic Q_w: 100 (the thesis), PickAndPlace and Slide 256 (DDPG+HER's)"""
+    """units per hidden layer of Q_w: 100 (the thesis); PickAndPlace, Slide 256 (DDPG+HER's, the reason in --gamma)"""
     critic_depth: Annotated[int | None, unset("INT", "per task")] = None
-    """hidden layers of Q_w: 2 (the thesis), FetchPickAndPlace and FetchSlide 3 (DDPG+HER's)"""
+    """hidden layers of Q_w: 2 (the thesis); FetchPickAndPlace and FetchSlide 3 (DDPG+HER's, the reason in --gamma)"""
     policy_width: int = 64
     """hidden units per layer of the policy's tanh mean network (the thesis 64; DDPG+HER 256, TQC 512)"""
     policy_depth: int = 2
@@ -164,9 +164,9 @@ class Args:
     strong_exploration: bool = True
     """Appendix A.5: with probability --random-eps a uniform random action, else a Gaussian sample, std --noise-eps"""
     random_eps: Annotated[float | None, unset("FLOAT", "per task")] = None
-    """with --strong-exploration, the uniform share: 0.2 (App. A.5), PickAndPlace and Slide 0.3 (DDPG + HER's)"""
+    """with --strong-exploration, the uniform share: 0.2 (App. A.5); PickAndPlace, Slide 0.3 (DDPG+HER's, as --gamma)"""
     noise_eps: Annotated[float | None, unset("FLOAT", "per task")] = None
-    """with --strong-exploration, the Gaussian std about mu: 0.6 (App. A.5), PickAndPlace and Slide 0.2 (DDPG+HER's)"""
+    """with --strong-exploration, Gaussian noise's std about mu: 0.6 (App. A.5); PickAndPlace, Slide 0.2 (as --gamma)"""
     n_eval_episodes: int = 50
     """evaluation episodes with the deterministic mean action, every epoch and at the end (thesis: 10)"""
 
