@@ -67,8 +67,8 @@ _EPOCHS_100 = {**_THESIS, "--total-timesteps": 4_000_000}
 _COMPLEX = ("FetchPickAndPlace-v4", "FetchPush-v4")
 
 # `fast`: ppgi_her.py's own defaults (2-episode cycles, one Adam per term of Eq. 36, ...; README), 600k steps
-# (on FetchPickAndPlace since 2026-12-22 with DDPG + HER's critic, gamma and exploration: fig12/13_fast's committed
-# CSVs ran before, at the thesis' 2 x 100, 0.99 and 0.2 / 0.6)
+# (on FetchPickAndPlace since 2026-12-22 with DDPG + HER's critic, gamma and exploration: fig13_fast's committed
+# FetchPickAndPlace CSVs ran before, at the thesis' 2 x 100, 0.99 and 0.2 / 0.6; fig12_fast's are FetchPush only)
 _FAST = Budget((1, 2, 3), {"--total-timesteps": 600_000}, "ppgi_her.py's measured defaults (batch 1024), 600k steps")
 
 
