@@ -161,6 +161,8 @@ class Args:
     """`decoupled`: the PPO term and KL stop weighted by min(1, pi_theta_k / b), b D's sampler (Hilton et al. 2021)"""
     normalise: bool = True
     """standardise the networks' inputs by running mean and std (App. A.4); --no-normalise is Fig. 15's ablation"""
+    norm_clip: float = 5.0
+    """clip of the networks' standardised inputs, +-norm-clip (App. A.4 and the HER code's clip_range: 5)"""
     strong_exploration: bool = True
     """Appendix A.5: with probability --random-eps a uniform random action, else a Gaussian sample, std --noise-eps"""
     random_eps: Annotated[float | None, unset("FLOAT", "per task")] = None
@@ -181,7 +183,7 @@ class UsageError(Exception): ...  # bad input: one line on stderr and exit code 
 # Range tables (checked first), and the update round of Alg. 2
 POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every
     cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
-    critic_width critic_depth policy_width policy_depth noise_eps""".split()
+    critic_width critic_depth policy_width policy_depth noise_eps norm_clip""".split()
 NON_NEGATIVE, FRACTIONS = (
     ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs"],
     ["nu", "nu_end", "gamma", "gae_lambda", "polyak", "random_eps"],
@@ -372,15 +374,17 @@ class RunningStats(NamedTuple):
         m2 = self.var * self.count + x.var(0) * len(x) + delta**2 * self.count * len(x) / n
         return RunningStats(n, self.mean + delta * len(x) / n, m2 / n)
 
-    def params(self):
-        """The float32 mean and std (floored at 0.01) that the networks' inputs are normalised with."""
-        return jnp.asarray(self.mean, jnp.float32), jnp.asarray(np.maximum(np.sqrt(self.var), 0.01), jnp.float32)
+    def params(self, clip=5.0):
+        """The float32 mean, std (floored at 0.01) and clip that the networks' inputs are standardised with."""
+        std = np.maximum(np.sqrt(self.var), 0.01)
+        return jnp.asarray(self.mean, jnp.float32), jnp.asarray(std, jnp.float32), jnp.asarray(clip, jnp.float32)
 
 
 def net_input(norm, obs, goal, xp=jnp):
-    """[normalised obs, normalised goal], the input of every network; norm = (obs_stats.params(),
-    goal_stats.params()). Raw values are clipped to +-200, standardised, clipped to +-5. With xp=np, on the host."""
-    f = lambda x, mean, std: ((x.clip(-200.0, 200.0) - mean) / std).clip(-5.0, 5.0)
+    """[normalised obs, normalised goal], the input of every network; norm = (obs_stats.params(clip),
+    goal_stats.params(clip)). Raw values are clipped to +-200, standardised, clipped to +-clip. With xp=np, on the
+    host."""
+    f = lambda x, mean, std, clip: ((x.clip(-200.0, 200.0) - mean) / std).clip(-clip, clip)
     return xp.concatenate([f(obs, *norm[0]), f(goal, *norm[1])], -1)
 
 
@@ -504,11 +508,11 @@ def model_like(env_id, config):
     return actor, critic, RunningStats.init(obs_dim), RunningStats.init(goal_dim)
 
 
-def evaluate_model(env_id, model, seed, n_episodes):
+def evaluate_model(env_id, model, seed, n_episodes, norm_clip):
     """Evaluation on an env of its own seeded `seed`: what --save-model records and --eval-model repeats."""
     envs, _ = make_vector_env(env_id, 1, seed, gym.vector.AutoresetMode.DISABLED)
     actor, _, obs_stats, goal_stats = model
-    norm, T = (obs_stats.params(), goal_stats.params()), gym.spec(env_id).max_episode_steps
+    norm, T = (obs_stats.params(norm_clip), goal_stats.params(norm_clip)), gym.spec(env_id).max_episode_steps
     return evaluate(envs, actor, norm, n_episodes, T)
 
 
@@ -854,6 +858,7 @@ def train(args: Args, run):
     decoupled = args.ppo_correction == "decoupled"
     explore = (args.random_eps, args.noise_eps) if args.strong_exploration else None  # App. A.5
     future_p = 1 - 1 / (1 + args.her_k) if args.her else 0.0  # Alg. 1: the share of relabelled transitions
+    norm_of = lambda L: (L.obs_stats.params(args.norm_clip), L.goal_stats.params(args.norm_clip))  # App. A.4
     start, restored = 0, run.begin(num_cycles * E * T, (L, buf))
     if restored:
         (L, buf), host = restored
@@ -866,7 +871,7 @@ def train(args: Args, run):
         epoch, global_step, clock = cycle // args.cycles_per_epoch, (cycle + 1) * E * T, [time.time()]
         nu = nu_at(epoch, args)
         # Alg. 2 line 8: D, E episodes of the stochastic policy pi_theta_k
-        space, norm = envs.single_action_space, (L.obs_stats.params(), L.goal_stats.params())
+        space, norm = envs.single_action_space, norm_of(L)
         ep = run_episodes(envs, make_policy(L.actor, norm, rng, space, explore), E, T)
         actor_k, norm_k = L.actor, norm
         clock.append(time.time())
@@ -875,9 +880,9 @@ def train(args: Args, run):
         buf = buffer_add(buf, ep.obs, ep.ag, np.repeat(ep.goal[:, None], T, 1), ep.action, ep.reward)
         newest = (buf.ptr - E + np.arange(E)) % len(buf.rewards)
         fresh = her_sample(buf, rng.choice(newest, E * T), rng.integers(0, T, E * T), rng, future_p)  # goals only
-        if args.normalise:  # else the stats stay at mean 0, std 1: inputs raw but for the clips to +-200, +-5
+        if args.normalise:  # else the stats stay at mean 0, std 1: inputs raw but for the clips to +-200, +-norm-clip
             L = L._replace(obs_stats=L.obs_stats.update(ep.obs), goal_stats=L.goal_stats.update(fresh.goal))
-        norm = (L.obs_stats.params(), L.goal_stats.params())
+        norm = norm_of(L)
 
         # Alg. 2 lines 10-11: critic_iters steps on HER minibatches from B, then the Polyak update
         mbs = sample_batches(buf, rng, args.critic_iters, args.batch_size, future_p, compute_reward)
@@ -1134,7 +1139,7 @@ class Run(contextlib.ExitStack):
         """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
         a, n, path = self.args, self.args.n_eval_episodes, os.path.join(self.dir, "model.eqx")
         write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
-        result = dict(seed=a.seed, n_eval_episodes=n) | evaluate_model(a.env_id, model, a.seed, n)
+        result = dict(seed=a.seed, n_eval_episodes=n) | evaluate_model(a.env_id, model, a.seed, n, a.norm_clip)
         write_atomic(path[:-4] + ".json", lambda f: json.dump(result, f, indent=2), "w")
         print(f"model saved to {path}", file=sys.stderr)
 
@@ -1208,7 +1213,7 @@ def evaluate_saved(args: Args, given):
         model = eqx.tree_deserialise_leaves(path, model_like(env_id, cfg))
     except Exception as e:  # a truncated or foreign file
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
-    result = evaluate_model(env_id, model, args.seed, n)
+    result = evaluate_model(env_id, model, args.seed, n, cfg.get("norm_clip", 5.0))  # older runs: App. A.4's
     text = lambda r: " ".join(f"{k}={r[k]:.3f}" for k in result)
     print(f"{env_id} {path}: {text(result)} over {n} episodes" + (f" (at save time: {text(saved)})" if saved else ""))
     return result

@@ -115,7 +115,8 @@ def measure(ph, actor, critic, obs_stats, goal_stats, cfg, n_episodes, horizon, 
     envs = gym.vector.SyncVectorEnv([make], autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     try:
         envs.reset(seed=seed)
-        norm = (obs_stats.params(), goal_stats.params())
+        clip = cfg.get("norm_clip", 5.0)  # a run from before --norm-clip: App. A.4's
+        norm = (obs_stats.params(clip), goal_stats.params(clip))
         policy = ph.make_policy(actor, norm, None, envs.single_action_space, deterministic=True)
         ep = ph.run_episodes(envs, policy, n_episodes, T + horizon)
         compute_reward = envs.envs[0].unwrapped.compute_reward

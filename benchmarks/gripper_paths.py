@@ -118,7 +118,8 @@ def load(ph, path, cfg):
         actor, _, obs_stats, goal_stats = eqx.tree_deserialise_leaves(path, like)
     except Exception as e:  # a truncated file, or one of another env's shapes
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
-    return actor, (obs_stats.params(), goal_stats.params())
+    clip = cfg.get("norm_clip", 5.0)  # a run from before --norm-clip: App. A.4's
+    return actor, (obs_stats.params(clip), goal_stats.params(clip))
 
 
 def paths_of(ph, model, cfg, n_episodes, seed):

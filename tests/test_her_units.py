@@ -103,10 +103,11 @@ def test_normaliser_matches_numpy_over_all_data_seen():
     assert s.count == len(allx)
     np.testing.assert_allclose(s.mean, allx.mean(0), rtol=1e-10)
     np.testing.assert_allclose(np.sqrt(s.var), allx.std(0), rtol=1e-10)
-    _, std = s.params()
+    _, std, clip = s.params()
     # the std floor (Appendix A.4): the third feature's std ~0.003 is raised to 0.01
     np.testing.assert_allclose(np.asarray(std), np.maximum(allx.std(0), 0.01), rtol=1e-6)
     assert float(std[2]) == pytest.approx(0.01)
+    assert float(clip) == 5.0  # App. A.4's clip of the standardised inputs, unless --norm-clip says otherwise
 
 
 def test_normaliser_clipping():

@@ -1,0 +1,194 @@
+"""Where FetchPickAndPlace's goals go once reached: of the deterministic episodes (the evaluation's mean action) that
+come within the success threshold of the goal at some step, which end there and, of those that do not, what the
+object did after its last step at the goal.
+
+Training's evaluation counts success at the episode's last step (`eval/success_rate`) and at any step
+(`eval/success_rate_any`); the gap between them is goals reached and then lost. This script replays a policy from fresh
+starts (an env seeded apart from training's) and sorts every episode by the object's state at its last step at the
+goal and at the episode's end, read from the observation (gripper position obs[0:3], object position obs[3:6], object
+relative to the gripper obs[6:9]):
+- `held at the goal` / `resting at the goal`: ended at the goal, in the gripper or not;
+- `dropped`: in the air (above its start) at its last step at the goal, back on the table at the end, not held;
+- `carried off`: in the gripper and in the air at the end, away from the goal;
+- `pushed off`: on the table at its last step at the goal and at the end (pushed or slid past it);
+- `lost, other`: lost in any other way;
+- `never reached, not lifted` / `never reached, lifted`: never at the goal, split by whether the object ever rose
+  5 cm (the `eval/lifted` of training); and `never reached` for tasks without an object to lift.
+Per class: the episodes, their share, how many of their goals are in the air (5 cm above the table), the median
+last step at the goal and the median distance to it at the end. Then, by the goal's height above the table (0-5,
+5-15, 15-30 and 30-45 cm), the share of episodes that end at the goal (beside --out, as <out>_heights.csv).
+"In the gripper" is the object's centre within --held of the gripper's, "in the air" 1 cm or more above its start
+(the table).
+
+    python benchmarks/lost_goals.py runs/<run>/                         # its checkpoint: the policy of now
+    python benchmarks/lost_goals.py runs/<run>/model.eqx runs/<other>/ --episodes 200 --out lost.csv
+"""
+
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from critic_error import load  # noqa: E402
+from gripper_paths import Parser, UsageError, usage_errors, write_table  # noqa: E402
+
+CLASSES = (
+    "held at the goal",
+    "resting at the goal",
+    "dropped",
+    "carried off",
+    "pushed off",
+    "lost, other",
+    "never reached, not lifted",
+    "never reached, lifted",
+    "never reached",
+)
+COLUMNS = ["source", "global_step", "outcome", "episodes", "share", "goals_in_air", "last_at_goal_median"]
+COLUMNS += ["end_distance_median"]
+BANDS = (
+    0.0,
+    0.05,
+    0.15,
+    0.3,
+    0.46,
+)  # m of goal above the object's start: FetchPickAndPlace lifts half its goals 0-45 cm
+AIR, LIFT = 0.01, 0.05  # m above the object's start: off the table; lifted (as ppgi_her.lifted counts)
+
+
+def outcomes(obs, ag, goal, threshold=0.05, held=0.03, has_object=True):
+    """Per episode (obs [E, T+1, obs_dim], ag [E, T+1, 3], goal [E, 3]): (its class in CLASSES, the last step at the
+    goal or -1, the distance to the goal at the end). Fetch's success is the achieved goal within `threshold`."""
+    dist = np.linalg.norm(ag - goal[:, None], axis=-1)  # [E, T+1]
+    at = dist < threshold
+    last = np.where(at.any(1), at.shape[1] - 1 - at[:, ::-1].argmax(1), -1)
+    rise = ag[:, :, 2] - ag[:, :1, 2]
+    in_air, in_hand = rise > AIR, np.linalg.norm(obs[:, :, 6:9], axis=-1) < held
+    out = []
+    for e, t in enumerate(last):
+        if not has_object:
+            name = "held at the goal" if at[e, -1] else ("lost, other" if t >= 0 else "never reached")
+        elif at[e, -1]:
+            name = "held at the goal" if in_hand[e, -1] else "resting at the goal"
+        elif t < 0:
+            name = "never reached, lifted" if rise[e].max() > LIFT else "never reached, not lifted"
+        elif in_hand[e, -1] and in_air[e, -1]:
+            name = "carried off"
+        elif in_air[e, t] and not in_air[e, -1]:
+            name = "dropped"
+        elif not in_air[e, t] and not in_air[e, -1]:
+            name = "pushed off"
+        else:
+            name = "lost, other"
+        out.append((name, int(t), float(dist[e, -1])))
+    return out
+
+
+def summary(source, step, got, goal_in_air):
+    """One row per class that occurs (in CLASSES' order) from outcomes' list and each episode's goal in the air."""
+    rows = []
+    for name in CLASSES:
+        idx = [i for i, g in enumerate(got) if g[0] == name]
+        if not idx:
+            continue
+        last = [got[i][1] for i in idx if got[i][1] >= 0]
+        rows.append(dict(source=source, global_step=step, outcome=name, episodes=len(idx), share=len(idx) / len(got)))
+        rows[-1] |= dict(goals_in_air=int(sum(goal_in_air[i] for i in idx)))
+        rows[-1] |= dict(last_at_goal_median=float(np.median(last)) if last else np.nan)
+        rows[-1] |= dict(end_distance_median=float(np.median([got[i][2] for i in idx])))
+    return rows
+
+
+def by_height(source, step, rise, success, success_any):
+    """Per band of BANDS (the goal's height above the object's start): episodes, the share ending at the goal, and
+    the share at it at any step."""
+    rows = []
+    for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True):
+        i = (rise >= lo) & (rise < hi) if lo > 0 else rise < hi
+        if i.any():
+            band = f"{lo * 100:.0f}-{hi * 100:.0f} cm"
+            rows.append(dict(source=source, global_step=step, goal_height=band, episodes=int(i.sum())))
+            rows[-1] |= dict(at_goal_end=float(success[i].mean()), at_goal_any=float(success_any[i].mean()))
+    return rows
+
+
+def replay(ph, cfg, actor, obs_stats, goal_stats, n_episodes, seed):
+    """n deterministic episodes of the mean action (as the evaluation plays them) from one env seeded `seed`."""
+    import gymnasium as gym  # noqa: PLC0415
+
+    envs, _ = ph.make_vector_env(cfg["env_id"], 1, seed, gym.vector.AutoresetMode.DISABLED)
+    try:
+        clip = cfg.get("norm_clip", 5.0)  # a run from before --norm-clip: App. A.4's
+        norm = obs_stats.params(clip), goal_stats.params(clip)
+        policy = ph.make_policy(actor, norm, None, None, deterministic=True)
+        ep = ph.run_episodes(envs, policy, n_episodes, gym.spec(cfg["env_id"]).max_episode_steps)
+        threshold = envs.get_attr("distance_threshold")[0]
+    finally:
+        envs.close()
+    return ep, threshold
+
+
+def parse(argv):
+    p = Parser(description=__doc__.split("\n\n")[0])
+    p.add_argument("models", nargs="+", help="ppgi_her.py run folders (their checkpoints) or saved model .eqx files")
+    p.add_argument("--episodes", type=int, default=200, help="episodes per model (default %(default)s)")
+    p.add_argument("--seed", type=int, default=40_000, help="env seed of the episodes (default %(default)s)")
+    p.add_argument("--held", type=float, default=0.03, help="object within this of the gripper: held (default 0.03 m)")
+    p.add_argument("--out", help="also write the table to this CSV")
+    args = p.parse_args(argv)
+    if args.episodes <= 0:
+        raise UsageError(f"--episodes must be positive, got {args.episodes}")
+    if args.seed < 0:
+        raise UsageError(f"--seed must be non-negative, got {args.seed}")
+    if not args.held > 0:
+        raise UsageError(f"--held must be positive, got {args.held}")
+    return args
+
+
+def main(argv=None):
+    with usage_errors("lost_goals.py"):
+        args = parse(sys.argv[1:] if argv is None else argv)
+        import ppgi_her as ph  # noqa: PLC0415
+
+        rows, heights = [], []
+        for path in args.models:
+            cfg, step, actor, _, obs_stats, goal_stats = load(ph, path)
+            ep, threshold = replay(ph, cfg, actor, obs_stats, goal_stats, args.episodes, args.seed)
+            has_object = not cfg["env_id"].startswith("FetchReach")
+            got = outcomes(ep.obs, ep.ag, ep.goal, threshold, args.held, has_object)
+            goal_in_air = ep.goal[:, 2] - ep.ag[:, 0, 2] > LIFT if has_object else np.zeros(len(got), bool)
+            table = summary(path, step, got, goal_in_air)
+            end, any_ = ep.success.mean(), ep.success_any.mean()
+            print(f"{path}: {cfg['env_id']}, {step:,} steps, {len(got)} episodes from env seed {args.seed}")
+            print(
+                f"  at the goal at the end {end:.2f}, at any step {any_:.2f}; goals in the air {goal_in_air.mean():.2f}"
+            )
+            for r in table:
+                last = (
+                    "" if np.isnan(r["last_at_goal_median"]) else f"last at it at t = {r['last_at_goal_median']:.0f}, "
+                )
+                print(
+                    f"  {r['outcome']:<26} {r['episodes']:4d} ({r['share']:4.0%}), {r['goals_in_air']:3d} goals in the "
+                    f"air; medians: {last}{r['end_distance_median'] * 100:.1f} cm from the goal at the end"
+                )
+            rows += table
+            if has_object:
+                heights += by_height(path, step, ep.goal[:, 2] - ep.ag[:, 0, 2], ep.success, ep.success_any)
+                print(
+                    "  by the goal's height above the table: "
+                    + ", ".join(
+                        f"{h['goal_height']} {h['at_goal_end']:.2f} of {h['episodes']}"
+                        for h in heights
+                        if h["source"] == path
+                    )
+                )
+        if args.out:
+            write_table(args.out, rows, COLUMNS, 4)
+            if heights:
+                write_table(os.path.splitext(args.out)[0] + "_heights.csv", heights, digits=4)
+
+
+if __name__ == "__main__":
+    main()
