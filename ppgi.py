@@ -366,8 +366,8 @@ def model_like(env_id, config):
     return build_models(obs_dim, act_dim, 1.0, jax.random.PRNGKey(0), size("critic", 100, 2), size("policy", 64, 2))[:2]
 
 
-def evaluate_model(env_id, model, seed, n_episodes):
-    """Evaluation on an env of its own seeded `seed`: what --save-model records and --eval-model repeats."""
+def evaluate_model(env_id, config, model, seed, n_episodes):
+    """What --save-model records and --eval-model repeats: evaluation on an env seeded `seed` (config: unused here)."""
     env = make_env(env_id)()
     env.reset(seed=seed)
     return evaluate(env, model[0], n_episodes)
@@ -901,7 +901,7 @@ class Run(contextlib.ExitStack):
         """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
         a, n, path = self.args, self.args.n_eval_episodes, os.path.join(self.dir, "model.eqx")
         write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
-        result = dict(seed=a.seed, n_eval_episodes=n) | evaluate_model(a.env_id, model, a.seed, n)
+        result = dict(seed=a.seed, n_eval_episodes=n) | evaluate_model(a.env_id, asdict(a), model, a.seed, n)
         write_atomic(path[:-4] + ".json", lambda f: json.dump(result, f, indent=2), "w")
         print(f"model saved to {path}", file=sys.stderr)
 
@@ -975,7 +975,7 @@ def evaluate_saved(args: Args, given):
         model = eqx.tree_deserialise_leaves(path, model_like(env_id, cfg))
     except Exception as e:  # a truncated or foreign file
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
-    result = evaluate_model(env_id, model, args.seed, n)
+    result = evaluate_model(env_id, cfg, model, args.seed, n)
     text = lambda r: " ".join(f"{k}={r[k]:.3f}" for k in result)
     print(f"{env_id} {path}: {text(result)} over {n} episodes" + (f" (at save time: {text(saved)})" if saved else ""))
     return result

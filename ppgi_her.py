@@ -376,14 +376,12 @@ class RunningStats(NamedTuple):
 
     def params(self, clip=5.0):
         """The float32 mean, std (floored at 0.01) and clip that the networks' inputs are standardised with."""
-        std = np.maximum(np.sqrt(self.var), 0.01)
-        return jnp.asarray(self.mean, jnp.float32), jnp.asarray(std, jnp.float32), jnp.asarray(clip, jnp.float32)
+        return tuple(jnp.asarray(x, jnp.float32) for x in (self.mean, np.maximum(np.sqrt(self.var), 0.01), clip))
 
 
 def net_input(norm, obs, goal, xp=jnp):
     """[normalised obs, normalised goal], the input of every network; norm = (obs_stats.params(clip),
-    goal_stats.params(clip)). Raw values are clipped to +-200, standardised, clipped to +-clip. With xp=np, on the
-    host."""
+    goal_stats.params(clip)). Raw values clipped to +-200, standardised, clipped to +-clip. xp=np: on the host."""
     f = lambda x, mean, std, clip: ((x.clip(-200.0, 200.0) - mean) / std).clip(-clip, clip)
     return xp.concatenate([f(obs, *norm[0]), f(goal, *norm[1])], -1)
 
@@ -508,11 +506,11 @@ def model_like(env_id, config):
     return actor, critic, RunningStats.init(obs_dim), RunningStats.init(goal_dim)
 
 
-def evaluate_model(env_id, model, seed, n_episodes, norm_clip):
-    """Evaluation on an env of its own seeded `seed`: what --save-model records and --eval-model repeats."""
+def evaluate_model(env_id, config, model, seed, n_episodes):
+    """What --save-model records and --eval-model repeats: evaluation on an env seeded `seed`, at the run's clip."""
     envs, _ = make_vector_env(env_id, 1, seed, gym.vector.AutoresetMode.DISABLED)
-    actor, _, obs_stats, goal_stats = model
-    norm, T = (obs_stats.params(norm_clip), goal_stats.params(norm_clip)), gym.spec(env_id).max_episode_steps
+    (actor, _, obs_stats, goal_stats), clip = model, config.get("norm_clip", 5.0)  # older runs: App. A.4's
+    norm, T = (obs_stats.params(clip), goal_stats.params(clip)), gym.spec(env_id).max_episode_steps
     return evaluate(envs, actor, norm, n_episodes, T)
 
 
@@ -1139,7 +1137,7 @@ class Run(contextlib.ExitStack):
         """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
         a, n, path = self.args, self.args.n_eval_episodes, os.path.join(self.dir, "model.eqx")
         write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
-        result = dict(seed=a.seed, n_eval_episodes=n) | evaluate_model(a.env_id, model, a.seed, n, a.norm_clip)
+        result = dict(seed=a.seed, n_eval_episodes=n) | evaluate_model(a.env_id, asdict(a), model, a.seed, n)
         write_atomic(path[:-4] + ".json", lambda f: json.dump(result, f, indent=2), "w")
         print(f"model saved to {path}", file=sys.stderr)
 
@@ -1213,7 +1211,7 @@ def evaluate_saved(args: Args, given):
         model = eqx.tree_deserialise_leaves(path, model_like(env_id, cfg))
     except Exception as e:  # a truncated or foreign file
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
-    result = evaluate_model(env_id, model, args.seed, n, cfg.get("norm_clip", 5.0))  # older runs: App. A.4's
+    result = evaluate_model(env_id, cfg, model, args.seed, n)
     text = lambda r: " ".join(f"{k}={r[k]:.3f}" for k in result)
     print(f"{env_id} {path}: {text(result)} over {n} episodes" + (f" (at save time: {text(saved)})" if saved else ""))
     return result

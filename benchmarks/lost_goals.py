@@ -15,8 +15,8 @@ relative to the gripper obs[6:9]):
 - `never reached, not lifted` / `never reached, lifted`: never at the goal, split by whether the object ever rose
   5 cm (the `eval/lifted` of training); and `never reached` for tasks without an object to lift.
 Per class: the episodes, their share, how many of their goals are in the air (5 cm above the table), the median
-last step at the goal and the median distance to it at the end. Then, by the goal's height above the table (0-5,
-5-15, 15-30 and 30-45 cm), the share of episodes that end at the goal (beside --out, as <out>_heights.csv).
+last step at the goal and the median distance to it at the end. Then, by the goal's height above the table (below
+5 cm, 5-15, 15-30, 30 cm and up), the share of episodes that end at the goal (beside --out, as <out>_heights.csv).
 "In the gripper" is the object's centre within --held of the gripper's, "in the air" 1 cm or more above its start
 (the table).
 
@@ -48,13 +48,7 @@ CLASSES = (
 )
 COLUMNS = ["source", "global_step", "outcome", "episodes", "share", "goals_in_air", "last_at_goal_median"]
 COLUMNS += ["end_distance_median"]
-BANDS = (
-    0.0,
-    0.05,
-    0.15,
-    0.3,
-    0.46,
-)  # m of goal above the object's start: FetchPickAndPlace lifts half its goals 0-45 cm
+EDGES = (0.05, 0.15, 0.3)  # m of the goal above the object's start (FetchPickAndPlace lifts half its goals 0-45 cm)
 AIR, LIFT = 0.01, 0.05  # m above the object's start: off the table; lifted (as ppgi_her.lifted counts)
 
 
@@ -102,13 +96,12 @@ def summary(source, step, got, goal_in_air):
 
 
 def by_height(source, step, rise, success, success_any):
-    """Per band of BANDS (the goal's height above the object's start): episodes, the share ending at the goal, and
-    the share at it at any step."""
-    rows = []
-    for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True):
-        i = (rise >= lo) & (rise < hi) if lo > 0 else rise < hi
+    """Per band between EDGES (the goal's height above the object's start): episodes, the share ending at the goal,
+    and the share at it at any step."""
+    rows, cm = [], [f"{e * 100:.0f}" for e in EDGES]
+    names = [f"below {cm[0]} cm", *(f"{a}-{b} cm" for a, b in zip(cm, cm[1:])), f"{cm[-1]} cm and up"]
+    for band, i in zip(names, (np.digitize(rise, EDGES) == k for k in range(len(names))), strict=True):
         if i.any():
-            band = f"{lo * 100:.0f}-{hi * 100:.0f} cm"
             rows.append(dict(source=source, global_step=step, goal_height=band, episodes=int(i.sum())))
             rows[-1] |= dict(at_goal_end=float(success[i].mean()), at_goal_any=float(success_any[i].mean()))
     return rows

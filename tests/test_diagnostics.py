@@ -22,6 +22,7 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 import critic_error  # noqa: E402
 import gripper_paths  # noqa: E402
 import kl_stop  # noqa: E402
+import lost_goals  # noqa: E402
 
 import ppgi_her  # noqa: E402
 
@@ -114,6 +115,65 @@ def test_kl_stop_writes_a_row_per_policy_step(sized_run, tmp_path, capsys):
     assert "lets through, exact" in capsys.readouterr().out
 
 
+def fetch_episodes(paths):
+    """Episodes [E, T+1] from per-episode object paths [(x, y, z) per step], the gripper on the object where a path's
+    step is marked held: obs[0:3] the gripper, obs[3:6] the object, obs[6:9] the object relative to the gripper."""
+    ag = np.array([[p[:3] for p in path] for path in paths], np.float32)
+    grip = np.array([[p[:3] if p[3] else (p[0], p[1], 0.9) for p in path] for path in paths], np.float32)
+    obs = np.zeros((*ag.shape[:2], 25), np.float32)
+    obs[..., 0:3], obs[..., 3:6], obs[..., 6:9] = grip, ag, ag - grip
+    return obs, ag
+
+
+def test_lost_goals_sorts_episodes_by_where_the_object_went():
+    z, up, goal, off = 0.42, 0.62, (1.3, 0.75, 0.62), (1.5, 0.75, 0.62)  # the table's height, the goal 20 cm up
+    at_goal, above, on_table = (*goal, 1), (1.3, 0.75, up, 1), (1.3, 0.75, z, 0)
+    paths = [
+        [(1.2, 0.75, z, 0), above, at_goal, at_goal],  # held at the goal
+        [(1.2, 0.75, z, 0), at_goal, at_goal, (1.3, 0.75, z, 0)],  # dropped: in the air at the goal, then down
+        [(1.2, 0.75, z, 0), at_goal, at_goal, (*off, 1)],  # carried off, still in the gripper
+        [(1.2, 0.75, z, 0), on_table, on_table, (1.5, 0.75, z, 0)],  # pushed off along the table (its goal there)
+        [(1.2, 0.75, z, 0), (1.2, 0.75, 0.5, 1), (1.2, 0.75, 0.5, 1), (1.2, 0.75, 0.5, 1)],  # lifted, never reached
+        [(1.2, 0.75, z, 0)] * 4,  # never moved
+    ]
+    obs, ag = fetch_episodes(paths)
+    goals = np.array([goal, goal, goal, (1.3, 0.75, z), goal, goal], np.float32)
+    got = lost_goals.outcomes(obs, ag, goals)
+    assert [g[0] for g in got] == [
+        "held at the goal",
+        "dropped",
+        "carried off",
+        "pushed off",
+        "never reached, lifted",
+        "never reached, not lifted",
+    ]
+    assert [g[1] for g in got] == [3, 2, 2, 2, -1, -1]  # the last step at the goal
+    assert got[2][2] == pytest.approx(0.2, abs=1e-5)  # carried 20 cm off
+
+
+def test_lost_goals_counts_success_by_the_goals_height():
+    rise = np.array([0.0, 0.02, 0.1, 0.2, 0.3, 0.45])  # 30 cm: the last band
+    end, any_ = np.array([1, 1, 1, 0, 0, 0], bool), np.array([1, 1, 1, 1, 1, 0], bool)
+    rows = lost_goals.by_height("run", 5, rise, end, any_)
+    assert [(r["goal_height"], r["episodes"], r["at_goal_end"], r["at_goal_any"]) for r in rows] == [
+        ("below 5 cm", 2, 1.0, 1.0),
+        ("5-15 cm", 1, 1.0, 1.0),
+        ("15-30 cm", 1, 0.0, 1.0),
+        ("30 cm and up", 2, 0.0, 0.5),
+    ]
+
+
+def test_lost_goals_writes_its_tables(sized_run, tmp_path, capsys):
+    out = tmp_path / "lost.csv"
+    lost_goals.main([sized_run, "--episodes", "3", "--out", str(out)])
+    rows = list(csv.DictReader(open(out)))
+    assert sum(int(r["episodes"]) for r in rows) == 3 and rows[0]["global_step"] == "300"
+    assert {r["outcome"] for r in rows} <= set(lost_goals.CLASSES)
+    heights = list(csv.DictReader(open(tmp_path / "lost_heights.csv")))
+    assert sum(int(r["episodes"]) for r in heights) == 3  # FetchPush: its goals on the table, in the first band
+    assert "at the goal at the end" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize(
     "tool,args,message",
     [
@@ -124,6 +184,9 @@ def test_kl_stop_writes_a_row_per_policy_step(sized_run, tmp_path, capsys):
         (kl_stop, ["nowhere"], "nowhere is not a run folder"),
         (kl_stop, [".", "--draws", "1"], "--draws must be at least 2, got 1"),
         (gripper_paths, [], "give either model paths or --sweep EXPERIMENT"),
+        (lost_goals, ["nowhere"], "nowhere is neither a run folder nor a model .eqx"),
+        (lost_goals, [".", "--episodes", "0"], "--episodes must be positive, got 0"),
+        (lost_goals, [".", "--held", "0"], "--held must be positive, got 0.0"),
         (gripper_paths, ["nowhere"], "no such model or folder: nowhere"),
     ],
 )

@@ -113,9 +113,19 @@ def test_normaliser_matches_numpy_over_all_data_seen():
 def test_normaliser_clipping():
     s = H.RunningStats.init(2).update(np.array([[1e6, 0.0], [-1e6, 2.0]]))
     assert s.mean[0] == 0.0 and np.sqrt(s.var[0]) == pytest.approx(200.0)  # raw values clipped to +-200
-    norm = ((jnp.array([0.0, 1.0]), jnp.array([1.0, 0.1])), (jnp.zeros(1), jnp.ones(1)))
+    five = jnp.float32(5.0)
+    norm = ((jnp.array([0.0, 1.0]), jnp.array([1.0, 0.1]), five), (jnp.zeros(1), jnp.ones(1), five))
     x = H.net_input(norm, jnp.array([[1e9, 3.0], [-1e9, -1e9]]), jnp.array([[1e9], [0.5]]))
     assert np.array_equal(np.asarray(x), [[5.0, 5.0, 5.0], [-5.0, -5.0, 0.5]])  # normalised values clipped to +-5
+    # --norm-clip: the clip each input's stats carry (RunningStats.params)
+    norm = tuple(H.RunningStats(np.ones(()), np.zeros(1), np.ones(1)).params(c) for c in (7.0, 5.0))
+    assert np.array_equal(
+        np.asarray(H.net_input(norm, jnp.array([[6.0], [-9.0]]), jnp.array([[6.0], [-9.0]]))),
+        [
+            [6.0, 5.0],
+            [-7.0, -5.0],
+        ],
+    )
 
 
 def gae_reference(r, v, nv, term, done, gamma, lam):

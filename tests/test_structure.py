@@ -92,7 +92,9 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # 0 / 0 / +13: --kl-estimate exact (gaussian_kl): the stop's sample on D's 100 mixture-drawn actions is that noisy.
 # 0 / 0 / +12: FetchPickAndPlace and FetchSlide default to DDPG + HER's critic, gamma and exploration (THESIS_TASK,
 # HARD_TASK, BUDGETS): with the thesis' values neither learned to pick or slide.
-CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 940}
+# 0 / 0 / +3: --norm-clip (App. A.4's clip of the standardised inputs): at 5, FetchPickAndPlace's object height
+# saturated 27 cm above the table after 600k steps, where its goals reach 45 cm and the policy stopped at 30-34.
+CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 943}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
