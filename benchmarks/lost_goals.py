@@ -15,7 +15,8 @@ relative to the gripper obs[6:9]):
 - `never reached, not lifted` / `never reached, lifted`: never at the goal, split by whether the object ever rose
   5 cm (the `eval/lifted` of training); and `never reached` for tasks without an object to lift.
 Per class: the episodes, their share, how many of their goals are in the air (5 cm above the table), and the medians
-of the last step at the goal, of the distance to it at the end and of the object's highest rise. Then, by the goal's
+of the last step at the goal, of the distance to it at the end and of the object's highest rise, and how many ended
+past the goal (beyond it on the line from the object's start: FetchSlide's overshoots). Then, by the goal's
 height above the table (below 5 cm, 5-15, 15-30, 30 cm and up), the share of episodes that end at the goal (beside
 --out, as <out>_heights.csv). "In the gripper" is the object's centre within --held of the gripper's, "in the air"
 1 cm or more above its start (the table).
@@ -47,15 +48,15 @@ CLASSES = (
     "never reached",
 )
 COLUMNS = ["source", "global_step", "outcome", "episodes", "share", "goals_in_air", "last_at_goal_median"]
-COLUMNS += ["end_distance_median", "top_median"]
+COLUMNS += ["end_distance_median", "top_median", "past_goal"]
 EDGES = (0.05, 0.15, 0.3)  # m of the goal above the object's start (FetchPickAndPlace lifts half its goals 0-45 cm)
 AIR, LIFT = 0.01, 0.05  # m above the object's start: off the table; lifted (as ppgi_her.lifted counts)
 
 
 def outcomes(obs, ag, goal, threshold=0.05, held=0.03, has_object=True):
     """Per episode (obs [E, T+1, obs_dim], ag [E, T+1, 3], goal [E, 3]): (its class in CLASSES, the last step at the
-    goal or -1, the distance to the goal at the end, the object's highest rise above its start). Fetch's success is
-    the achieved goal within `threshold`."""
+    goal or -1, the distance to the goal at the end, the object's highest rise above its start, whether it ended past
+    the goal along the line from its start). Fetch's success is the achieved goal within `threshold`."""
     dist = np.linalg.norm(ag - goal[:, None], axis=-1)  # [E, T+1]
     at = dist < threshold
     last = np.where(at.any(1), at.shape[1] - 1 - at[:, ::-1].argmax(1), -1)
@@ -77,7 +78,8 @@ def outcomes(obs, ag, goal, threshold=0.05, held=0.03, has_object=True):
             name = "pushed off"
         else:
             name = "lost, other"
-        out.append((name, int(t), float(dist[e, -1]), float(rise[e].max())))
+        past = np.dot(ag[e, -1] - goal[e], goal[e] - ag[e, 0]) > 0  # beyond the goal, seen from the start
+        out.append((name, int(t), float(dist[e, -1]), float(rise[e].max()), bool(past)))
     return out
 
 
@@ -93,7 +95,7 @@ def summary(source, step, got, goal_in_air):
         rows[-1] |= dict(goals_in_air=int(sum(goal_in_air[i] for i in idx)))
         rows[-1] |= dict(last_at_goal_median=float(np.median(last)) if last else np.nan)
         rows[-1] |= dict(end_distance_median=float(np.median([got[i][2] for i in idx])))
-        rows[-1] |= dict(top_median=float(np.median([got[i][3] for i in idx])))
+        rows[-1] |= dict(top_median=float(np.median([got[i][3] for i in idx])), past_goal=sum(got[i][4] for i in idx))
     return rows
 
 
@@ -167,7 +169,7 @@ def main(argv=None):
                 print(
                     f"  {r['outcome']:<26} {r['episodes']:4d} ({r['share']:4.0%}), {r['goals_in_air']:3d} goals in the "
                     f"air; medians: {last}{r['end_distance_median'] * 100:.1f} cm from the goal at the end, "
-                    f"lifted {r['top_median'] * 100:.0f} cm at most"
+                    f"lifted {r['top_median'] * 100:.0f} cm at most; {r['past_goal']} ended past the goal"
                 )
             rows += table
             if has_object:

@@ -150,6 +150,7 @@ def test_lost_goals_sorts_episodes_by_where_the_object_went():
     assert [g[1] for g in got] == [3, 2, 2, 2, -1, -1]  # the last step at the goal
     assert got[2][2] == pytest.approx(0.2, abs=1e-5)  # carried 20 cm off
     assert got[4][3] == pytest.approx(0.08, abs=1e-5) and got[5][3] == 0.0  # the object's highest rise
+    assert [g[4] for g in got] == [False, False, True, True, False, False]  # carried and pushed beyond the goal
 
 
 def test_lost_goals_counts_success_by_the_goals_height():
