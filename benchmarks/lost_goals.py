@@ -11,15 +11,17 @@ relative to the gripper obs[6:9]):
 - `dropped`: in the air (above its start) at its last step at the goal, back on the table at the end, not held;
 - `carried off`: in the gripper and in the air at the end, away from the goal;
 - `pushed off`: on the table at its last step at the goal and at the end (pushed or slid past it);
-- `lost, other`: lost in any other way;
+- `lost, other`: lost in any other way (set down off the goal, still in the gripper, among them);
 - `never reached, not lifted` / `never reached, lifted`: never at the goal, split by whether the object ever rose
   5 cm (the `eval/lifted` of training); and `never reached` for tasks without an object to lift.
 Per class: the episodes, their share, how many of their goals are in the air (5 cm above the table), and the medians
 of the last step at the goal, of the distance to it at the end and of the object's highest rise, and how many ended
 past the goal (beyond it on the line from the object's start: FetchSlide's overshoots). Then, by the goal's
 height above the table (below 5 cm, 5-15, 15-30, 30 cm and up), the share of episodes that end at the goal (beside
---out, as <out>_heights.csv). "In the gripper" is the object's centre within --held of the gripper's, "in the air"
-1 cm or more above its start (the table).
+--out, as <out>_heights.csv), and the height above which the networks' input of the object's height is clipped
+(the run's --norm-clip standard deviations of its statistics above their mean): the object's own coordinate does not
+tell heights above it apart (the gripper's still may). "In the gripper" is the object's centre within --held of the
+gripper's, "in the air" 1 cm or more above its start (the table).
 
     python benchmarks/lost_goals.py runs/<run>/                         # its checkpoint: the policy of now
     python benchmarks/lost_goals.py runs/<run>/model.eqx runs/<other>/ --episodes 200 --out lost.csv
@@ -56,10 +58,11 @@ AIR, LIFT = 0.01, 0.05  # m above the object's start: off the table; lifted (as 
 def outcomes(obs, ag, goal, threshold=0.05, held=0.03, has_object=True):
     """Per episode (obs [E, T+1, obs_dim], ag [E, T+1, 3], goal [E, 3]): (its class in CLASSES, the last step at the
     goal or -1, the distance to the goal at the end, the object's highest rise above its start, whether it ended past
-    the goal along the line from its start). Fetch's success is the achieved goal within `threshold`."""
+    the goal along the line from its start). Fetch's success is the achieved goal within `threshold`, counted after
+    steps 1..T as `eval/success_rate_any` counts it (an object that starts at its goal has not reached it)."""
     dist = np.linalg.norm(ag - goal[:, None], axis=-1)  # [E, T+1]
-    at = dist < threshold
-    last = np.where(at.any(1), at.shape[1] - 1 - at[:, ::-1].argmax(1), -1)
+    at = dist[:, 1:] < threshold  # after each step t = 1..T
+    last = np.where(at.any(1), at.shape[1] - at[:, ::-1].argmax(1), -1)
     rise = ag[:, :, 2] - ag[:, :1, 2]
     in_air, in_hand = rise > AIR, np.linalg.norm(obs[:, :, 6:9], axis=-1) < held
     out = []
@@ -72,7 +75,7 @@ def outcomes(obs, ag, goal, threshold=0.05, held=0.03, has_object=True):
             name = "never reached, lifted" if rise[e].max() > LIFT else "never reached, not lifted"
         elif in_hand[e, -1] and in_air[e, -1]:
             name = "carried off"
-        elif in_air[e, t] and not in_air[e, -1]:
+        elif in_air[e, t] and not in_air[e, -1] and not in_hand[e, -1]:
             name = "dropped"
         elif not in_air[e, t] and not in_air[e, -1]:
             name = "pushed off"
@@ -111,14 +114,12 @@ def by_height(source, step, rise, success, success_any):
     return rows
 
 
-def replay(ph, cfg, actor, obs_stats, goal_stats, n_episodes, seed):
+def replay(ph, cfg, actor, norm, n_episodes, seed):
     """n deterministic episodes of the mean action (as the evaluation plays them) from one env seeded `seed`."""
     import gymnasium as gym  # noqa: PLC0415
 
     envs, _ = ph.make_vector_env(cfg["env_id"], 1, seed, gym.vector.AutoresetMode.DISABLED)
     try:
-        clip = cfg.get("norm_clip", 5.0)  # a run from before --norm-clip: App. A.4's
-        norm = obs_stats.params(clip), goal_stats.params(clip)
         policy = ph.make_policy(actor, norm, None, None, deterministic=True)
         ep = ph.run_episodes(envs, policy, n_episodes, gym.spec(cfg["env_id"]).max_episode_steps)
         threshold = envs.get_attr("distance_threshold")[0]
@@ -152,7 +153,9 @@ def main(argv=None):
         rows, heights = [], []
         for path in args.models:
             cfg, step, actor, _, obs_stats, goal_stats = load(ph, path)
-            ep, threshold = replay(ph, cfg, actor, obs_stats, goal_stats, args.episodes, args.seed)
+            clip = cfg.get("norm_clip", 5.0)  # a run from before --norm-clip: App. A.4's
+            norm = obs_stats.params(clip), goal_stats.params(clip)
+            ep, threshold = replay(ph, cfg, actor, norm, args.episodes, args.seed)
             has_object = not cfg["env_id"].startswith("FetchReach")
             got = outcomes(ep.obs, ep.ag, ep.goal, threshold, args.held, has_object)
             goal_in_air = ep.goal[:, 2] - ep.ag[:, 0, 2] > LIFT if has_object else np.zeros(len(got), bool)
@@ -173,15 +176,13 @@ def main(argv=None):
                 )
             rows += table
             if has_object:
-                heights += by_height(path, step, ep.goal[:, 2] - ep.ag[:, 0, 2], ep.success, ep.success_any)
-                print(
-                    "  by the goal's height above the table: "
-                    + ", ".join(
-                        f"{h['goal_height']} {h['at_goal_end']:.2f} of {h['episodes']}"
-                        for h in heights
-                        if h["source"] == path
-                    )
-                )
+                mine = by_height(path, step, ep.goal[:, 2] - ep.ag[:, 0, 2], ep.success, ep.success_any)
+                mean, std, _ = map(np.asarray, norm[0])
+                top = float(mean[5] + clip * std[5] - ep.ag[:, 0, 2].mean())  # obs[5]: the object's height
+                heights += [h | dict(height_input_saturates=top) for h in mine]
+                bands = ", ".join(f"{h['goal_height']} {h['at_goal_end']:.2f} of {h['episodes']}" for h in mine)
+                print(f"  by the goal's height above the table: {bands}")
+                print(f"  the object's height, standardised, reaches the clip {top * 100:.0f} cm above the table")
         if args.out:
             write_table(args.out, rows, COLUMNS, 4)
             if heights:

@@ -115,6 +115,29 @@ def test_kl_stop_writes_a_row_per_policy_step(sized_run, tmp_path, capsys):
     assert "lets through, exact" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize(
+    "tool,args",
+    [
+        (lost_goals, ["{run}", "--episodes", "1"]),
+        (critic_error, ["{run}", "--episodes", "1", "--horizon", "2"]),
+        (gripper_paths, ["{run}/model.eqx", "--episodes", "1", "--out", "{run}/paths.png"]),
+        (kl_stop, ["{run}", "--draws", "2"]),
+    ],
+    ids=lambda v: getattr(v, "__name__", ""),
+)
+def test_the_tools_standardise_at_the_runs_norm_clip(tool, args, sized_run, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    shutil.copytree(sized_run, run)
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps(cfg | dict(norm_clip=1.0)))
+    clips, params = [], ppgi_her.RunningStats.params
+    monkeypatch.setattr(
+        ppgi_her.RunningStats, "params", lambda self, clip=5.0: clips.append(clip) or params(self, clip)
+    )
+    tool.main([a.format(run=run) for a in args])
+    assert clips and set(clips) == {1.0}
+
+
 def fetch_episodes(paths):
     """Episodes [E, T+1] from per-episode object paths [(x, y, z) per step], the gripper on the object where a path's
     step is marked held: obs[0:3] the gripper, obs[3:6] the object, obs[6:9] the object relative to the gripper."""
@@ -135,9 +158,13 @@ def test_lost_goals_sorts_episodes_by_where_the_object_went():
         [(1.2, 0.75, z, 0), on_table, on_table, (1.5, 0.75, z, 0)],  # pushed off along the table (its goal there)
         [(1.2, 0.75, z, 0), (1.2, 0.75, 0.5, 1), (1.2, 0.75, 0.5, 1), (1.2, 0.75, 0.5, 1)],  # lifted, never reached
         [(1.2, 0.75, z, 0)] * 4,  # never moved
+        [(1.2, 0.75, z, 0), on_table, on_table, on_table],  # resting at the goal (on the table)
+        [(1.2, 0.75, z, 0), at_goal, at_goal, (1.5, 0.75, z, 1)],  # set down off the goal, still held: other
+        [on_table, (1.4, 0.75, z, 0), (1.5, 0.75, z, 0), (1.5, 0.75, z, 0)],  # started at its goal: not reached
     ]
     obs, ag = fetch_episodes(paths)
-    goals = np.array([goal, goal, goal, (1.3, 0.75, z), goal, goal], np.float32)
+    table = (1.3, 0.75, z)
+    goals = np.array([goal, goal, goal, table, goal, goal, table, goal, table], np.float32)
     got = lost_goals.outcomes(obs, ag, goals)
     assert [g[0] for g in got] == [
         "held at the goal",
@@ -146,11 +173,17 @@ def test_lost_goals_sorts_episodes_by_where_the_object_went():
         "pushed off",
         "never reached, lifted",
         "never reached, not lifted",
+        "resting at the goal",
+        "lost, other",
+        "never reached, not lifted",
     ]
-    assert [g[1] for g in got] == [3, 2, 2, 2, -1, -1]  # the last step at the goal
+    assert [g[1] for g in got] == [3, 2, 2, 2, -1, -1, 3, 2, -1]  # the last step at the goal
     assert got[2][2] == pytest.approx(0.2, abs=1e-5)  # carried 20 cm off
     assert got[4][3] == pytest.approx(0.08, abs=1e-5) and got[5][3] == 0.0  # the object's highest rise
-    assert [g[4] for g in got] == [False, False, True, True, False, False]  # carried and pushed beyond the goal
+    assert [g[4] for g in got[:6]] == [False, False, True, True, False, False]  # carried and pushed beyond the goal
+    # FetchReach: the achieved goal is the gripper; at the goal at the end, or lost, or never reached
+    reach = lost_goals.outcomes(obs[:3], ag[:3], goals[:3], has_object=False)
+    assert [g[0] for g in reach] == ["held at the goal", "lost, other", "lost, other"]
 
 
 def test_lost_goals_counts_success_by_the_goals_height():

@@ -128,6 +128,15 @@ def test_normaliser_clipping():
     )
 
 
+def test_a_saved_model_evaluates_at_its_runs_norm_clip(monkeypatch):
+    seen = []
+    monkeypatch.setattr(H, "evaluate", lambda envs, actor, norm, *rest: seen.append(float(norm[0][2])) or {})
+    model = H.model_like("FetchReach-v4", {})
+    for config in ({"norm_clip": 2.5}, {}):  # a run's config; one from before the flag: App. A.4's 5
+        H.evaluate_model("FetchReach-v4", config, model, 0, 1)
+    assert seen == [2.5, 5.0]
+
+
 def gae_reference(r, v, nv, term, done, gamma, lam):
     """Plain-Python GAE and rewards-to-go for one env, time steps in order."""
     adv, ret, a_next, g_next = [0.0] * len(r), [0.0] * len(r), 0.0, 0.0

@@ -93,7 +93,7 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # 0 / 0 / +12: FetchPickAndPlace and FetchSlide default to DDPG + HER's critic, gamma and exploration (THESIS_TASK,
 # HARD_TASK, BUDGETS): with the thesis' values neither learned to pick or slide.
 # 0 / 0 / +3: --norm-clip (App. A.4's clip of the standardised inputs): at 5, FetchPickAndPlace's object height
-# saturated 27 cm above the table after 600k steps, where its goals reach 45 cm and the policy stopped at 30-34.
+# input reached it 27 cm above the table at 610k steps, where its goals reach 45 cm and those above 30 cm were missed.
 CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 943}
 
 
