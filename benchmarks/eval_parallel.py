@@ -17,11 +17,13 @@ import jax
 import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from gripper_paths import norm_of  # noqa: E402
+
 import ppgi_her as H  # noqa: E402
 
 
 def learner(env_id, run_dir):
-    """The Learner of a run's checkpoint, or a fresh one (with the buffer shape it was saved beside), its input clip."""
+    """The Learner of a run's checkpoint, or a fresh one; with the buffer shape it was saved beside, and its config."""
     env = H.make_env(env_id)()
     (od, gd), ad, T = H.env_dims(env.observation_space), env.action_space.shape[0], env.spec.max_episode_steps
     actor, critic, value = H.build_models(od, gd, ad, 0.4, jax.random.PRNGKey(0))
@@ -29,7 +31,7 @@ def learner(env_id, run_dir):
     opts = (init(3e-4, actor),) * 2, init(1e-3, critic), init(1e-3, value)
     L = H.Learner(actor, critic, critic, value, *opts, H.RunningStats.init(od), H.RunningStats.init(gd))
     if not run_dir:
-        return L, 5.0, "a fresh policy"
+        return L, {}, "a fresh policy"
     with open(os.path.join(run_dir, H.CHECKPOINT), "rb") as f:
         saved = pickle.load(f)
     cfg = saved["config"]
@@ -38,7 +40,7 @@ def learner(env_id, run_dir):
     L = L._replace(actor=actor, critic=critic, critic_target=critic, critic_opt=init(1e-3, critic))
     buf = H.buffer_init(cfg["buffer_size"] // T, T, od, gd, ad)
     L, _ = H.put_arrays(saved["arrays"], (L, buf))
-    return L, cfg.get("norm_clip", 5.0), f"the policy of {run_dir} at step {saved['global_step']}"
+    return L, cfg, f"the policy of {run_dir} at step {saved['global_step']}"
 
 
 def main():
@@ -54,8 +56,8 @@ def main():
     many, _ = H.make_vector_env(a.env_id, a.num_envs, 10_000, mode)
     sequence = H.make_env(a.env_id)()  # the one env whose episodes `many` plays
     sequence.reset(seed=10_000)
-    L, clip, what = learner(a.env_id, a.run)
-    norm = (L.obs_stats.params(clip), L.goal_stats.params(clip))
+    L, cfg, what = learner(a.env_id, a.run)
+    norm = norm_of(cfg, L.obs_stats, L.goal_stats)
     print(f"{a.env_id}, {what}, {a.episodes} episodes, {os.cpu_count()} cores:\n")
     print(f"| repeat | one in-process env s | {a.num_envs} env processes s | ratio | success (one, many) | alike |")
     print("|---|---|---|---|---|---|")

@@ -36,7 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from critic_error import load  # noqa: E402
-from gripper_paths import Parser, UsageError, usage_errors, write_table  # noqa: E402
+from gripper_paths import Parser, UsageError, norm_of, usage_errors, write_table  # noqa: E402
 
 CLASSES = (
     "held at the goal",
@@ -153,12 +153,12 @@ def main(argv=None):
         rows, heights = [], []
         for path in args.models:
             cfg, step, actor, _, obs_stats, goal_stats = load(ph, path)
-            clip = cfg.get("norm_clip", 5.0)  # a run from before --norm-clip: App. A.4's
-            norm = obs_stats.params(clip), goal_stats.params(clip)
+            norm = norm_of(cfg, obs_stats, goal_stats)
             ep, threshold = replay(ph, cfg, actor, norm, args.episodes, args.seed)
             has_object = not cfg["env_id"].startswith("FetchReach")
             got = outcomes(ep.obs, ep.ag, ep.goal, threshold, args.held, has_object)
-            goal_in_air = ep.goal[:, 2] - ep.ag[:, 0, 2] > LIFT if has_object else np.zeros(len(got), bool)
+            goal_rise = ep.goal[:, 2] - ep.ag[:, 0, 2]  # the goal's height above the object's start
+            goal_in_air = goal_rise > LIFT if has_object else np.zeros(len(got), bool)
             table = summary(path, step, got, goal_in_air)
             end, any_ = ep.success.mean(), ep.success_any.mean()
             print(f"{path}: {cfg['env_id']}, {step:,} steps, {len(got)} episodes from env seed {args.seed}")
@@ -176,8 +176,8 @@ def main(argv=None):
                 )
             rows += table
             if has_object:
-                mine = by_height(path, step, ep.goal[:, 2] - ep.ag[:, 0, 2], ep.success, ep.success_any)
-                mean, std, _ = map(np.asarray, norm[0])
+                mine = by_height(path, step, goal_rise, ep.success, ep.success_any)
+                mean, std, clip = map(np.asarray, norm[0])
                 top = float(mean[5] + clip * std[5] - ep.ag[:, 0, 2].mean())  # obs[5]: the object's height
                 heights += [h | dict(height_input_saturates=top) for h in mine]
                 bands = ", ".join(f"{h['goal_height']} {h['at_goal_end']:.2f} of {h['episodes']}" for h in mine)
