@@ -163,6 +163,8 @@ class Args:
     """standardise the networks' inputs by running mean and std (App. A.4); --no-normalise is Fig. 15's ablation"""
     norm_clip: float = 5.0
     """clip of the networks' standardised inputs, +-norm-clip (App. A.4 and the HER code's clip_range: 5)"""
+    norm_clip_positions: Annotated[float | None, unset("FLOAT", "--norm-clip")] = None
+    """ours: the clip of the standardised positions (gripper, object, object - gripper; goal), the rest --norm-clip"""
     strong_exploration: bool = True
     """Appendix A.5: with probability --random-eps a uniform random action, else a Gaussian sample, std --noise-eps"""
     random_eps: Annotated[float | None, unset("FLOAT", "per task")] = None
@@ -183,7 +185,7 @@ class UsageError(Exception): ...  # bad input: one line on stderr and exit code 
 # Range tables (checked first), and the update round of Alg. 2
 POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every
     cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
-    critic_width critic_depth policy_width policy_depth noise_eps norm_clip""".split()
+    critic_width critic_depth policy_width policy_depth noise_eps norm_clip norm_clip_positions""".split()
 NON_NEGATIVE, FRACTIONS = (
     ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs"],
     ["nu", "nu_end", "gamma", "gae_lambda", "polyak", "random_eps"],
@@ -379,8 +381,16 @@ class RunningStats(NamedTuple):
         return tuple(jnp.asarray(x, jnp.float32) for x in (self.mean, np.maximum(np.sqrt(self.var), 0.01), clip))
 
 
+def norm_of(config, obs_stats, goal_stats):
+    """The networks' `norm`: the stats' float32 mean, std and a clip per input: --norm-clip-positions on the positions
+    (obs[:9]: the gripper's, the object's, their difference; obs[:3] on FetchReach; the goal), --norm-clip elsewhere."""
+    clip = config.get("norm_clip", 5.0)  # a run from before the flags: App. A.4's 5 on every input
+    pos, n = config.get("norm_clip_positions") or clip, 3 if config["env_id"].startswith("FetchReach") else 9
+    return obs_stats.params(np.where(np.arange(len(obs_stats.mean)) < n, pos, clip)), goal_stats.params(pos)
+
+
 def net_input(norm, obs, goal, xp=jnp):
-    """[normalised obs, normalised goal], the input of every network; norm = (obs_stats.params(clip),
+    """[normalised obs, normalised goal], the input of every network; norm = norm_of(...), or (obs_stats.params(clip),
     goal_stats.params(clip)). Raw values clipped to +-200, standardised, clipped to +-clip. xp=np: on the host."""
     f = lambda x, mean, std, clip: ((x.clip(-200.0, 200.0) - mean) / std).clip(-clip, clip)
     return xp.concatenate([f(obs, *norm[0]), f(goal, *norm[1])], -1)
@@ -509,8 +519,8 @@ def model_like(env_id, config):
 def evaluate_model(env_id, config, model, seed, n_episodes):
     """What --save-model records and --eval-model repeats: evaluation on an env seeded `seed`, at the run's clip."""
     envs, _ = make_vector_env(env_id, 1, seed, gym.vector.AutoresetMode.DISABLED)
-    (actor, _, obs_stats, goal_stats), clip = model, config.get("norm_clip", 5.0)  # older runs: App. A.4's
-    norm, T = (obs_stats.params(clip), goal_stats.params(clip)), gym.spec(env_id).max_episode_steps
+    actor, _, obs_stats, goal_stats = model
+    norm, T = norm_of(config, obs_stats, goal_stats), gym.spec(env_id).max_episode_steps
     return evaluate(envs, actor, norm, n_episodes, T)
 
 
@@ -856,7 +866,6 @@ def train(args: Args, run):
     decoupled = args.ppo_correction == "decoupled"
     explore = (args.random_eps, args.noise_eps) if args.strong_exploration else None  # App. A.5
     future_p = 1 - 1 / (1 + args.her_k) if args.her else 0.0  # Alg. 1: the share of relabelled transitions
-    norm_of = lambda L: (L.obs_stats.params(args.norm_clip), L.goal_stats.params(args.norm_clip))  # App. A.4
     start, restored = 0, run.begin(num_cycles * E * T, (L, buf))
     if restored:
         (L, buf), host = restored
@@ -869,7 +878,7 @@ def train(args: Args, run):
         epoch, global_step, clock = cycle // args.cycles_per_epoch, (cycle + 1) * E * T, [time.time()]
         nu = nu_at(epoch, args)
         # Alg. 2 line 8: D, E episodes of the stochastic policy pi_theta_k
-        space, norm = envs.single_action_space, norm_of(L)
+        space, norm = envs.single_action_space, norm_of(vars(args), L.obs_stats, L.goal_stats)
         ep = run_episodes(envs, make_policy(L.actor, norm, rng, space, explore), E, T)
         actor_k, norm_k = L.actor, norm
         clock.append(time.time())
@@ -880,7 +889,7 @@ def train(args: Args, run):
         fresh = her_sample(buf, rng.choice(newest, E * T), rng.integers(0, T, E * T), rng, future_p)  # goals only
         if args.normalise:  # else the stats stay at mean 0, std 1: inputs raw but for the clips to +-200, +-norm-clip
             L = L._replace(obs_stats=L.obs_stats.update(ep.obs), goal_stats=L.goal_stats.update(fresh.goal))
-        norm = norm_of(L)
+        norm = norm_of(vars(args), L.obs_stats, L.goal_stats)  # App. A.4
 
         # Alg. 2 lines 10-11: critic_iters steps on HER minibatches from B, then the Polyak update
         mbs = sample_batches(buf, rng, args.critic_iters, args.batch_size, future_p, compute_reward)

@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from gripper_paths import Parser, UsageError, config_of, global_step_of, norm_of, usage_errors, write_table  # noqa: E402
+from gripper_paths import Parser, UsageError, config_of, global_step_of, usage_errors, write_table  # noqa: E402
 
 COLUMNS = ["source", "global_step", "goal", "episodes", "states", "q_mean", "return_mean", "bias", "rmse", "corr"]
 
@@ -115,7 +115,7 @@ def measure(ph, actor, critic, obs_stats, goal_stats, cfg, n_episodes, horizon, 
     envs = gym.vector.SyncVectorEnv([make], autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     try:
         envs.reset(seed=seed)
-        norm = norm_of(cfg, obs_stats, goal_stats)
+        norm = ph.norm_of(cfg, obs_stats, goal_stats)
         policy = ph.make_policy(actor, norm, None, envs.single_action_space, deterministic=True)
         ep = ph.run_episodes(envs, policy, n_episodes, T + horizon)
         compute_reward = envs.envs[0].unwrapped.compute_reward

@@ -17,7 +17,6 @@ import jax
 import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from gripper_paths import norm_of  # noqa: E402
 
 import ppgi_her as H  # noqa: E402
 
@@ -57,7 +56,7 @@ def main():
     sequence = H.make_env(a.env_id)()  # the one env whose episodes `many` plays
     sequence.reset(seed=10_000)
     L, cfg, what = learner(a.env_id, a.run)
-    norm = norm_of(cfg, L.obs_stats, L.goal_stats)
+    norm = H.norm_of(cfg, L.obs_stats, L.goal_stats)
     print(f"{a.env_id}, {what}, {a.episodes} episodes, {os.cpu_count()} cores:\n")
     print(f"| repeat | one in-process env s | {a.num_envs} env processes s | ratio | success (one, many) | alike |")
     print("|---|---|---|---|---|---|")

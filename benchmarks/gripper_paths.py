@@ -60,13 +60,6 @@ def write_table(path, rows, columns=None, digits=None):
     print(f"wrote {path}", file=sys.stderr)
 
 
-def norm_of(cfg, obs_stats, goal_stats):
-    """The `norm` the run's networks read its inputs with: its statistics at its --norm-clip (a run from before the
-    flag: App. A.4's 5)."""
-    clip = cfg.get("norm_clip", 5.0)
-    return obs_stats.params(clip), goal_stats.params(clip)
-
-
 def find_models(paths):
     """Expand folders to the models in them (model.eqx and models/model_*.eqx), in training order."""
     out = []
@@ -125,7 +118,7 @@ def load(ph, path, cfg):
         actor, _, obs_stats, goal_stats = eqx.tree_deserialise_leaves(path, like)
     except Exception as e:  # a truncated file, or one of another env's shapes
         raise UsageError(f"cannot load {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
-    return actor, norm_of(cfg, obs_stats, goal_stats)
+    return actor, ph.norm_of(cfg, obs_stats, goal_stats)  # at the run's clips
 
 
 def paths_of(ph, model, cfg, n_episodes, seed):

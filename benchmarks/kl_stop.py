@@ -136,7 +136,7 @@ def measure(ph, a, global_step, L, buf, draws, seed):
     E, T = a.episodes_per_cycle, gym.spec(a.env_id).max_episode_steps
     envs = gym.vector.SyncVectorEnv([lambda: gym.make(a.env_id)] * E, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     rng, explore = np.random.default_rng(seed), (a.random_eps, a.noise_eps) if a.strong_exploration else None
-    norm, space = (L.obs_stats.params(a.norm_clip), L.goal_stats.params(a.norm_clip)), envs.single_action_space
+    norm, space = ph.norm_of(vars(a), L.obs_stats, L.goal_stats), envs.single_action_space
     nu = jnp.asarray(ph.nu_at(global_step // (E * T) // a.cycles_per_epoch, a), jnp.float32)  # the next cycle's
     future_p = 1 - 1 / (1 + a.her_k) if a.her else 0.0
     out = []

@@ -36,7 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from critic_error import load  # noqa: E402
-from gripper_paths import Parser, UsageError, norm_of, usage_errors, write_table  # noqa: E402
+from gripper_paths import Parser, UsageError, usage_errors, write_table  # noqa: E402
 
 CLASSES = (
     "held at the goal",
@@ -153,7 +153,7 @@ def main(argv=None):
         rows, heights = [], []
         for path in args.models:
             cfg, step, actor, _, obs_stats, goal_stats = load(ph, path)
-            norm = norm_of(cfg, obs_stats, goal_stats)
+            norm = ph.norm_of(cfg, obs_stats, goal_stats)
             ep, threshold = replay(ph, cfg, actor, norm, args.episodes, args.seed)
             has_object = not cfg["env_id"].startswith("FetchReach")
             got = outcomes(ep.obs, ep.ag, ep.goal, threshold, args.held, has_object)
@@ -178,7 +178,7 @@ def main(argv=None):
             if has_object:
                 mine = by_height(path, step, goal_rise, ep.success, ep.success_any)
                 mean, std, clip = map(np.asarray, norm[0])
-                top = float(mean[5] + clip * std[5] - ep.ag[:, 0, 2].mean())  # obs[5]: the object's height
+                top = float(mean[5] + clip[5] * std[5] - ep.ag[:, 0, 2].mean())  # obs[5]: the object's height
                 heights += [h | dict(height_input_saturates=top) for h in mine]
                 bands = ", ".join(f"{h['goal_height']} {h['at_goal_end']:.2f} of {h['episodes']}" for h in mine)
                 print(f"  by the goal's height above the table: {bands}")

@@ -125,17 +125,16 @@ def test_kl_stop_writes_a_row_per_policy_step(sized_run, tmp_path, capsys):
     ],
     ids=lambda v: getattr(v, "__name__", ""),
 )
-def test_the_tools_standardise_at_the_runs_norm_clip(tool, args, sized_run, tmp_path, monkeypatch):
+def test_the_tools_standardise_at_the_runs_clips(tool, args, sized_run, tmp_path, monkeypatch):
     run = tmp_path / "run"
     shutil.copytree(sized_run, run)
     cfg = json.loads((run / "config.json").read_text())
-    (run / "config.json").write_text(json.dumps(cfg | dict(norm_clip=1.0)))
+    (run / "config.json").write_text(json.dumps(cfg | dict(norm_clip=1.0, norm_clip_positions=2.0)))
     clips, params = [], ppgi_her.RunningStats.params
-    monkeypatch.setattr(
-        ppgi_her.RunningStats, "params", lambda self, clip=5.0: clips.append(clip) or params(self, clip)
-    )
+    seen = lambda self, clip=5.0: clips.append(tuple(np.unique(clip))) or params(self, clip)
+    monkeypatch.setattr(ppgi_her.RunningStats, "params", seen)
     tool.main([a.format(run=run) for a in args])
-    assert clips and set(clips) == {1.0}
+    assert clips and set(clips) == {(1.0, 2.0), (2.0,)}  # the obs's positions and the goal at 2, the rest at 1
 
 
 def fetch_episodes(paths):

@@ -185,6 +185,7 @@ FLIPPED = [  # (flag, a column the option changes in the first rows)
     (["--noise-eps", "0.2"], "losses/qf_loss"),
     (["--no-normalise"], "losses/qf_loss"),
     (["--norm-clip", "1"], "losses/qf_loss"),
+    (["--norm-clip-positions", "1"], "losses/qf_loss"),
     (["--ppo-correction", "decoupled"], "losses/approx_kl"),
     (["--kl-estimate", "exact"], "losses/approx_kl"),
 ]

@@ -128,13 +128,24 @@ def test_normaliser_clipping():
     )
 
 
+@pytest.mark.parametrize("env_id, positions", [("FetchPush-v4", 9), ("FetchReach-v4", 3)])
+def test_the_positions_take_their_own_clip(env_id, positions):
+    o, g = H.RunningStats.init(10 if env_id.startswith("FetchReach") else 25), H.RunningStats.init(3)  # Fetch's
+    clips = lambda config: [np.broadcast_to(n[2], n[0].shape) for n in H.norm_of(config | dict(env_id=env_id), o, g)]
+    obs, goal = clips(dict(norm_clip=5.0, norm_clip_positions=20.0))
+    assert list(obs) == [20.0] * positions + [5.0] * (len(obs) - positions) and list(goal) == [20.0] * 3
+    for config in (dict(norm_clip=2.5, norm_clip_positions=None), {}):  # unset: --norm-clip; before both: App. A.4's 5
+        obs, goal = clips(config)
+        assert set(obs) == set(goal) == {config.get("norm_clip", 5.0)}
+
+
 def test_a_saved_model_evaluates_at_its_runs_norm_clip(monkeypatch):
     seen = []
-    monkeypatch.setattr(H, "evaluate", lambda envs, actor, norm, *rest: seen.append(float(norm[0][2])) or {})
+    monkeypatch.setattr(H, "evaluate", lambda envs, actor, norm, *rest: seen.append(norm[0][2].tolist()) or {})
     model = H.model_like("FetchReach-v4", {})
-    for config in ({"norm_clip": 2.5}, {}):  # a run's config; one from before the flag: App. A.4's 5
-        H.evaluate_model("FetchReach-v4", config, model, 0, 1)
-    assert seen == [2.5, 5.0]
+    for config in ({"norm_clip": 2.5, "norm_clip_positions": 9.0}, {}):  # a run's; one from before the flags: 5
+        H.evaluate_model("FetchReach-v4", config | {"env_id": "FetchReach-v4"}, model, 0, 1)
+    assert seen == [[9.0] * 3 + [2.5] * 7, [5.0] * 10]
 
 
 def gae_reference(r, v, nv, term, done, gamma, lam):

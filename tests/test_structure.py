@@ -94,7 +94,9 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # HARD_TASK, BUDGETS): with the thesis' values neither learned to pick or slide.
 # 0 / 0 / +3: --norm-clip (App. A.4's clip of the standardised inputs): at 5, FetchPickAndPlace's object height
 # input reached it 27 cm above the table at 610k steps, where its goals reach 45 cm and those above 30 cm were missed.
-CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 943}
+# 0 / 0 / +9: --norm-clip-positions and norm_of, the one place a run's inputs get their clips (train, evaluate_model
+# and the benchmark tools): at 5 FetchPickAndPlace's goals above 30 cm were the ones missed at 1M steps.
+CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 952}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
