@@ -19,9 +19,9 @@ of the last step at the goal, of the distance to it at the end and of the object
 past the goal (beyond it on the line from the object's start: FetchSlide's overshoots). Then, by the goal's
 height above the table (below 5 cm, 5-15, 15-30, 30 cm and up), the share of episodes that end at the goal (beside
 --out, as <out>_heights.csv), and the height above which the networks' input of the object's height is clipped
-(the run's --norm-clip standard deviations of its statistics above their mean): the object's own coordinate does not
-tell heights above it apart (the gripper's still may). "In the gripper" is the object's centre within --held of the
-gripper's, "in the air" 1 cm or more above its start (the table).
+(the run's --norm-clip-positions standard deviations of its statistics above their mean): the object's own
+coordinate does not tell heights above it apart (the gripper's still may). "In the gripper" is the object's centre
+within --held of the gripper's, "in the air" 1 cm or more above its start (the table).
 
     python benchmarks/lost_goals.py runs/<run>/                         # its checkpoint: the policy of now
     python benchmarks/lost_goals.py runs/<run>/model.eqx runs/<other>/ --episodes 200 --out lost.csv
