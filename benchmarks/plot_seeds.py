@@ -28,8 +28,8 @@ def evals(path, metric, label_by=("seed",)):
 
         cfg = json.load(open(config))
         seed = ", ".join(f"{k} {cfg.get(k)}" for k in label_by) if label_by != ("seed",) else cfg.get("seed")
-    elif re.fullmatch(r"seed\d+\.csv", os.path.basename(path)):  # a copy made by --copy-csv-to
-        seed = int(os.path.basename(path)[4:-4])
+    elif m := re.fullmatch(r"seed(\d+)(?:_(\w+))?\.csv", os.path.basename(path)):  # seed<N>.csv: --copy-csv-to's
+        seed = int(m[1]) if m[2] is None else f"{m[1]} ({m[2].replace('_', ' ')})"  # seed<N>_rerun.csv: another run
     return seed, [(int(r["global_step"]), float(r["wall_time"]) / 60, float(r[metric])) for r in rows if r[metric]]
 
 

@@ -1,5 +1,6 @@
 """benchmarks/compare_arms.py: a steady arm and a swinging arm are told apart by every steadiness column, the
-window reads only the end of each run, and bad input is one line and exit code 2."""
+window reads only the end of each run, and bad input is one line and exit code 2; plot_seeds.py names each committed
+copy by its file."""
 
 import os
 import sys
@@ -91,3 +92,13 @@ def test_until_reads_every_run_to_the_same_step(tmp_path):
     assert whole.returncode == 0 and cut.returncode == 0, whole.stderr + cut.stderr
     assert whole.stdout.splitlines()[-1].startswith("| late | 1 | 110k |")
     assert cut.stdout.splitlines()[-1].startswith("| late | 1 | - |")
+
+
+def test_plot_seeds_names_a_committed_copy_by_its_file(tmp_path):
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import plot_seeds  # noqa: PLC0415
+
+    rows = "global_step,wall_time,eval/success_rate\n10000,60.0,0.5\n"
+    for name, seed in [("seed2.csv", 2), ("seed1_rerun_partial.csv", "1 (rerun partial)"), ("other.csv", None)]:
+        (tmp_path / name).write_text(rows)
+        assert plot_seeds.evals(str(tmp_path / name), "eval/success_rate") == (seed, [(10_000, 1.0, 0.5)])
