@@ -30,7 +30,7 @@ def learner(env_id, run_dir):
     opts = (init(3e-4, actor),) * 2, init(1e-3, critic), init(1e-3, value)
     L = H.Learner(actor, critic, critic, value, *opts, H.RunningStats.init(od), H.RunningStats.init(gd))
     if not run_dir:
-        return L, {}, "a fresh policy"
+        return L, dict(env_id=env_id), "a fresh policy"  # the config norm_of reads: the defaults' clips
     with open(os.path.join(run_dir, H.CHECKPOINT), "rb") as f:
         saved = pickle.load(f)
     cfg = saved["config"]

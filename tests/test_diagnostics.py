@@ -137,6 +137,14 @@ def test_the_tools_standardise_at_the_runs_clips(tool, args, sized_run, tmp_path
     assert clips and set(clips) == {(1.0, 2.0), (2.0,)}  # the obs's positions and the goal at 2, the rest at 1
 
 
+def test_eval_parallel_standardises_a_fresh_policy_at_the_default_clips():
+    import eval_parallel  # noqa: PLC0415
+
+    L, cfg, _ = eval_parallel.learner("FetchPush-v4", None)  # no --run: a fresh policy, no config.json
+    obs, goal = ppgi_her.norm_of(cfg, L.obs_stats, L.goal_stats)
+    assert np.asarray(obs[2]).tolist() == [5.0] * 25 and float(goal[2]) == 5.0  # App. A.4's
+
+
 def fetch_episodes(paths):
     """Episodes [E, T+1] from per-episode object paths [(x, y, z) per step], the gripper on the object where a path's
     step is marked held: obs[0:3] the gripper, obs[3:6] the object, obs[6:9] the object relative to the gripper."""
