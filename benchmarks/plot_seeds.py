@@ -28,8 +28,10 @@ def evals(path, metric, label_by=("seed",)):
 
         cfg = json.load(open(config))
         seed = ", ".join(f"{k} {cfg.get(k)}" for k in label_by) if label_by != ("seed",) else cfg.get("seed")
-    elif m := re.fullmatch(r"seed(\d+)(?:_(\w+))?\.csv", os.path.basename(path)):  # seed<N>.csv: --copy-csv-to's
-        seed = int(m[1]) if m[2] is None else f"{m[1]} ({m[2].replace('_', ' ')})"  # seed<N>_rerun.csv: another run
+    elif m := re.fullmatch(r"(?:(\w+?)_)?seed(\d+)(?:_(\w+))?\.csv", os.path.basename(path)):
+        # seed<N>.csv: --copy-csv-to's; seed<N>_rerun.csv, <arm>_seed<N>.csv: another run, or a screen's
+        note = " ".join(part.replace("_", " ") for part in (m[1], m[3]) if part)
+        seed = int(m[2]) if not note else f"{m[2]} ({note})"
     return seed, [(int(r["global_step"]), float(r["wall_time"]) / 60, float(r[metric])) for r in rows if r[metric]]
 
 
@@ -63,8 +65,9 @@ def main(argv=None):
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for path, seed, pts in runs:
+        name = os.path.basename(path) if seed is None else seed
         if not pts:
-            print(f"| {seed} | no evaluation yet |" + " |" * (len(head) - 2))
+            print(f"| {name} | no evaluation yet |" + " |" * (len(head) - 2))
             continue
         label = f"seed {seed}" if seed is not None else path
         axes[0].plot([s for s, _, _ in pts], [v for _, _, v in pts], "o-", ms=2, label=label)
@@ -81,7 +84,7 @@ def main(argv=None):
         hold = holds_from(pts, 0.8)
         hold = f"{hold[0]:,} ({hold[1]:.1f})" if hold else "-"
         last = f"{pts[-1][0]:,} ({pts[-1][1]:.1f})"
-        print(f"| {seed} | {cells[0]} | {cells[1]} | {pts[-1][2]:.2f} | {after} | {share} | {span} | {hold} | {last} |")
+        print(f"| {name} | {cells[0]} | {cells[1]} | {pts[-1][2]:.2f} | {after} | {share} | {span} | {hold} | {last} |")
         if a.copy_csv_to:
             os.makedirs(a.copy_csv_to, exist_ok=True)
             shutil.copy(path, os.path.join(a.copy_csv_to, f"seed{seed}.csv"))

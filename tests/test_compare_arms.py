@@ -99,6 +99,12 @@ def test_plot_seeds_names_a_committed_copy_by_its_file(tmp_path):
     import plot_seeds  # noqa: PLC0415
 
     rows = "global_step,wall_time,eval/success_rate\n10000,60.0,0.5\n"
-    for name, seed in [("seed2.csv", 2), ("seed1_rerun_partial.csv", "1 (rerun partial)"), ("other.csv", None)]:
+    for name, seed in [
+        ("seed2.csv", 2),
+        ("seed1_rerun_partial.csv", "1 (rerun partial)"),
+        ("herk4_seed1_partial.csv", "1 (herk4 partial)"),
+        ("c256x3_g098_explore_seed1.csv", "1 (c256x3 g098 explore)"),
+        ("other.csv", None),
+    ]:
         (tmp_path / name).write_text(rows)
         assert plot_seeds.evals(str(tmp_path / name), "eval/success_rate") == (seed, [(10_000, 1.0, 0.5)])
