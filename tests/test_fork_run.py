@@ -1,0 +1,85 @@
+"""benchmarks/fork_run.py: a fork of a ppgi_her.py run goes on from the source's checkpoint exactly as the source
+would (same learner, buffer, RNGs and env states), and differs only where a changed setting makes it; what would not
+fit the checkpoint, or fails the script's checks, is one line and exit code 2, with nothing written."""
+
+import csv
+import json
+import os
+import shutil
+import sys
+
+import pytest
+from conftest import ROOT, TINY, run_script
+
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+import fork_run  # noqa: E402
+
+TRAINING = ("losses/qf_loss", "losses/policy_loss", "losses/value_loss", "charts/episodic_return", "losses/approx_kl")
+
+
+def rows(run_dir):
+    return list(csv.DictReader(open(os.path.join(run_dir, "progress.csv"))))
+
+
+def resumed_to(run_dir, steps):
+    p = run_script("ppgi_her.py", ["--resume", str(run_dir), "--total-timesteps", str(steps)], os.path.dirname(run_dir))
+    assert p.returncode == 0, p.stderr
+    return rows(run_dir)
+
+
+@pytest.fixture(scope="module")
+def source(shared_run, tmp_path_factory):
+    """A tiny FetchPush run at its end (300 steps, a checkpoint), copied into runs/ of a folder of its own."""
+    runs = tmp_path_factory.mktemp("fork") / "runs"
+    return shutil.copytree(shared_run("ppgi_her.py", *TINY["ppgi_her.py"]), runs / "source")
+
+
+def test_a_fork_goes_on_as_its_source_would_and_a_change_changes_it(source, tmp_path):
+    runs = tmp_path / "runs"
+    src = shutil.copytree(source, runs / "src")
+    same, clipped = runs / "same", runs / "clipped"
+    fork_run.main([str(src), str(same), "--set", "exp_name=renamed"])
+    fork_run.main([str(src), str(clipped), "--set", "norm_clip_positions=1"])
+    clip = json.loads((clipped / "config.json").read_text())["norm_clip_positions"]
+    assert repr(clip) == "1.0"  # a float, as the field
+    record = json.loads((clipped / "forked_from.json").read_text())
+    assert record["global_step"] == 300 and record["changes"] == dict(norm_clip_positions=1.0)
+    assert rows(same) == rows(src)  # progress.csv to the checkpoint
+    a, b, c = resumed_to(src, 600), resumed_to(same, 600), resumed_to(clipped, 600)
+    assert len(a) == len(b) == len(c) > len(rows(source))
+    assert [[r[k] for k in TRAINING] for r in a] == [[r[k] for k in TRAINING] for r in b]
+    n = len(rows(source))
+    assert [[r[k] for k in TRAINING] for r in a[:n]] == [[r[k] for k in TRAINING] for r in c[:n]]
+    assert [r["losses/qf_loss"] for r in a[n:]] != [r["losses/qf_loss"] for r in c[n:]]
+
+
+@pytest.mark.parametrize(
+    "sets,message",
+    [
+        ([], "nothing to change: give at least one --set KEY=VALUE"),
+        (["critic_width=8"], "--set critic_width=8: expected KEY=VALUE with KEY one of nu, "),
+        (["her_k"], "--set her_k: expected KEY=VALUE"),
+        (["clip_target=3"], "--set clip_target=3: clip_target is True in the run, not a value of that kind"),
+        (["gamma=2"], "the changed config: --gamma must be in [0, 1], got 2.0"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_code_2(sets, message, source, tmp_path, capsys):
+    args = [str(source), str(tmp_path / "new"), *(x for s in sets for x in ("--set", s))]
+    with pytest.raises(SystemExit) as e:
+        fork_run.main(args)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("fork_run.py: error: ") and message in err and err.count("\n") == 1, err
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_missing_source_or_an_existing_target_is_refused(source, tmp_path, capsys):
+    for args, message in [
+        ([str(tmp_path / "nowhere"), str(tmp_path / "new")], "no run folder"),
+        ([str(tmp_path), str(tmp_path / "new")], "is missing or is not the config of a ppgi_her.py run"),
+        ([str(source), str(source)], "exists: the fork goes into a new folder"),
+    ]:
+        with pytest.raises(SystemExit) as e:
+            fork_run.main([*args, "--set", "her_k=2"])
+        assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()
