@@ -72,19 +72,15 @@ def fork(ph, src, dst, pairs):
         ph.check_args(ph.Args(**{k: new[k] for k in names}))
     except (ph.UsageError, TypeError) as e:
         raise UsageError(f"the changed config: {e}") from None
-    os.makedirs(dst)
     with open(os.path.join(src, "progress.csv"), "rb") as f:
         head = f.read(saved["progress_bytes"])
-    with open(os.path.join(dst, "progress.csv"), "wb") as f:
-        f.write(head)
     saved["config"] = saved["config"] | changes
-    with open(os.path.join(dst, ph.CHECKPOINT), "wb") as f:
-        pickle.dump(saved, f, protocol=pickle.HIGHEST_PROTOCOL)
-    with open(os.path.join(dst, "config.json"), "w") as f:
-        json.dump(new, f, indent=2)
     record = dict(source=os.path.abspath(src), global_step=saved["global_step"], changes=changes)
-    with open(os.path.join(dst, "forked_from.json"), "w") as f:
-        json.dump(record, f, indent=2)
+    out = lambda name: os.path.join(dst, name)  # the script's write_atomic makes the folder and writes each file whole
+    ph.write_atomic(out("progress.csv"), lambda f: f.write(head))
+    ph.write_atomic(out(ph.CHECKPOINT), lambda f: pickle.dump(saved, f, protocol=pickle.HIGHEST_PROTOCOL))
+    ph.write_atomic(out("config.json"), lambda f: json.dump(new, f, indent=2), "w")
+    ph.write_atomic(out("forked_from.json"), lambda f: json.dump(record, f, indent=2), "w")
     return saved["global_step"]
 
 
