@@ -20,8 +20,11 @@ past the goal (beyond it on the line from the object's start: FetchSlide's overs
 height above the table (below 5 cm, 5-15, 15-30, 30 cm and up), the share of episodes that end at the goal (beside
 --out, as <out>_heights.csv), and the height above which the networks' input of the object's height is clipped
 (the run's --norm-clip-positions standard deviations of its statistics above their mean): the object's own
-coordinate does not tell heights above it apart (the gripper's still may). "In the gripper" is the object's centre
-within --held of the gripper's, "in the air" 1 cm or more above its start (the table).
+coordinate does not tell heights above it apart (the gripper's still may). Then, on any task, the same share split
+by whether the networks' inputs clip the goal: the object's position input when the object stands at the goal
+(obs[3:6], the obs statistics), the goal's own input (the goal statistics), both or neither (beside --out, as
+<out>_clip.csv): FetchSlide's goals lie far along the table from where the object rests. "In the gripper" is the
+object's centre within --held of the gripper's, "in the air" 1 cm or more above its start (the table).
 
     python benchmarks/lost_goals.py runs/<run>/                         # its checkpoint: the policy of now
     python benchmarks/lost_goals.py runs/<run>/model.eqx runs/<other>/ --episodes 200 --out lost.csv
@@ -114,6 +117,30 @@ def by_height(source, step, rise, success, success_any):
     return rows
 
 
+CLIPPED = ("neither clipped", "object's input clipped", "goal's input clipped", "both clipped")
+
+
+def clipped_at_goal(goal, norm):
+    """Per episode of goals [E, 3]: whether the networks' input clips the object's position when the object stands at
+    its goal (obs[3:6] standardised by the obs statistics), and whether it clips the goal's own input, on any axis.
+    norm = ppgi_her.norm_of(...)."""
+    (obs_mean, obs_std, obs_clip), (goal_mean, goal_std, goal_clip) = (tuple(map(np.asarray, n)) for n in norm)
+    obj = np.abs(goal - obs_mean[3:6]) / obs_std[3:6] > obs_clip[3:6]
+    own = np.abs(goal - goal_mean) / goal_std > goal_clip
+    return obj.any(1), own.any(1)
+
+
+def by_clip(source, step, obj, own, success, success_any):
+    """Per class of CLIPPED (from clipped_at_goal's two masks): episodes, the share ending at the goal, and the share
+    at it at any step."""
+    rows = []
+    for name, i in zip(CLIPPED, (~obj & ~own, obj & ~own, ~obj & own, obj & own), strict=True):
+        if i.any():
+            rows.append(dict(source=source, global_step=step, goal=name, episodes=int(i.sum())))
+            rows[-1] |= dict(at_goal_end=float(success[i].mean()), at_goal_any=float(success_any[i].mean()))
+    return rows
+
+
 def replay(ph, cfg, actor, norm, n_episodes, seed):
     """n deterministic episodes of the mean action (as the evaluation plays them) from one env seeded `seed`."""
     import gymnasium as gym  # noqa: PLC0415
@@ -150,7 +177,7 @@ def main(argv=None):
         args = parse(sys.argv[1:] if argv is None else argv)
         import ppgi_her as ph  # noqa: PLC0415
 
-        rows, heights = [], []
+        rows, heights, clips = [], [], []
         for path in args.models:
             cfg, step, actor, _, obs_stats, goal_stats = load(ph, path)
             norm = ph.norm_of(cfg, obs_stats, goal_stats)
@@ -183,10 +210,17 @@ def main(argv=None):
                 bands = ", ".join(f"{h['goal_height']} {h['at_goal_end']:.2f} of {h['episodes']}" for h in mine)
                 print(f"  by the goal's height above the table: {bands}")
                 print(f"  the object's height, standardised, reaches the clip {top * 100:.0f} cm above the table")
+            mine = by_clip(path, step, *clipped_at_goal(ep.goal, norm), ep.success, ep.success_any)
+            clips += mine
+            print(
+                "  by the inputs' clip at the goal: "
+                + ", ".join(f"{c['goal']} {c['at_goal_end']:.2f} of {c['episodes']}" for c in mine)
+            )
         if args.out:
             write_table(args.out, rows, COLUMNS, 4)
             if heights:
                 write_table(os.path.splitext(args.out)[0] + "_heights.csv", heights, digits=4)
+            write_table(os.path.splitext(args.out)[0] + "_clip.csv", clips, digits=4)
 
 
 if __name__ == "__main__":

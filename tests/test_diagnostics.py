@@ -205,6 +205,22 @@ def test_lost_goals_counts_success_by_the_goals_height():
     ]
 
 
+def test_lost_goals_splits_success_by_whether_the_inputs_clip_the_goal():
+    obs_mean, obs_std = np.zeros(25, np.float32), np.ones(25, np.float32)
+    obs_mean[3:6], obs_std[3:6] = (1.3, 0.75, 0.42), (0.1, 0.1, 0.01)  # the object at rest: 5 stds out is 5 cm up
+    norm = (obs_mean, obs_std, np.full(25, 5.0)), (np.array([1.3, 0.75, 0.5]), np.full(3, 0.2), 5.0)
+    goals = np.array([[1.3, 0.75, 0.42], [1.3, 0.75, 0.6], [1.3, 1.95, 0.42], [2.5, 0.75, 0.6]], np.float32)
+    obj, own = lost_goals.clipped_at_goal(goals, norm)
+    assert obj.tolist() == [False, True, True, True] and own.tolist() == [False, False, True, True]
+    end, any_ = np.array([1, 0, 0, 1], bool), np.array([1, 1, 0, 1], bool)
+    rows = lost_goals.by_clip("run", 5, obj, own, end, any_)
+    assert [(r["goal"], r["episodes"], r["at_goal_end"], r["at_goal_any"]) for r in rows] == [
+        ("neither clipped", 1, 1.0, 1.0),
+        ("object's input clipped", 1, 0.0, 1.0),
+        ("both clipped", 2, 0.5, 0.5),
+    ]
+
+
 def test_lost_goals_writes_its_tables(sized_run, tmp_path, capsys):
     out = tmp_path / "lost.csv"
     lost_goals.main([sized_run, "--episodes", "3", "--out", str(out)])
@@ -213,6 +229,8 @@ def test_lost_goals_writes_its_tables(sized_run, tmp_path, capsys):
     assert {r["outcome"] for r in rows} <= set(lost_goals.CLASSES)
     heights = list(csv.DictReader(open(tmp_path / "lost_heights.csv")))
     assert sum(int(r["episodes"]) for r in heights) == 3  # FetchPush: its goals on the table, in the first band
+    clips = list(csv.DictReader(open(tmp_path / "lost_clip.csv")))
+    assert sum(int(r["episodes"]) for r in clips) == 3 and {r["goal"] for r in clips} <= set(lost_goals.CLIPPED)
     assert "at the goal at the end" in capsys.readouterr().out
 
 
