@@ -1,6 +1,7 @@
 """The READMEs stay true to the scripts: every `python ppgi*.py ...` command in a code block of README.md or
 benchmarks/README.md parses with the script's own parser (a renamed or removed flag, or a value it no longer
-takes, fails here), each script's `--help` exits 0, and every image the READMEs show exists."""
+takes, fails here), each script's `--help` exits 0, every image the READMEs show exists, and every link within the
+repository reaches a file and, with a #fragment, one of that Markdown file's headings."""
 
 import importlib
 import os
@@ -133,3 +134,36 @@ def test_the_readme_states_ppgi_her_defaults_as_the_script_resolves_them():
         thesis[0].total_timesteps // 10**6,
     )
     assert thesis[1].batch_size == int(re.search(r"batch 4096 / FetchReach (\d+),", text).group(1))
+
+
+def heading_anchors(path):
+    """The #fragments of a Markdown file's headings as GitHub makes them: lower case, each character other than a
+    letter, digit, `_`, `-` or space dropped, spaces made `-`, a repeated one suffixed -1, -2, ..."""
+    anchors, seen, fenced = set(), {}, False
+    for line in open(path).read().splitlines():
+        fenced ^= line.strip().startswith("```")
+        m = None if fenced else re.match(r"#{1,6} +(.*?) *$", line)
+        if m:
+            slug = re.sub(r"[^\w\- ]", "", m.group(1).lower()).replace(" ", "-")
+            anchors.add(slug if slug not in seen else f"{slug}-{seen[slug]}")
+            seen[slug] = seen.get(slug, 0) + 1
+    return anchors
+
+
+def test_heading_anchors_follow_githubs_rule(tmp_path):
+    md = tmp_path / "x.md"
+    md.write_text("# A b\n## The clip at +-10: `fork_run.py` (0.99)\n```\n# not a heading\n```\n## A b\n")
+    assert heading_anchors(md) == {"a-b", "the-clip-at--10-fork_runpy-099", "a-b-1"}
+
+
+@pytest.mark.parametrize("readme", READMES)
+def test_every_link_within_the_repository_resolves(readme):
+    path, broken = os.path.join(ROOT, readme), []
+    for target in re.findall(r"\]\(([^)\s]+)\)", open(path).read()):
+        if re.match(r"[a-z]+:", target):  # https:, mailto:
+            continue
+        file, _, fragment = target.partition("#")
+        file = os.path.normpath(os.path.join(os.path.dirname(path), file)) if file else path
+        if not os.path.exists(file) or (fragment and file.endswith(".md") and fragment not in heading_anchors(file)):
+            broken.append(target)
+    assert not broken, broken
