@@ -108,13 +108,26 @@ def summary(source, step, got, goal_in_air):
 def by_height(source, step, rise, success, success_any):
     """Per band between EDGES (the goal's height above the object's start): episodes, the share ending at the goal,
     and the share at it at any step."""
-    rows, cm = [], [f"{e * 100:.0f}" for e in EDGES]
+    cm = [f"{e * 100:.0f}" for e in EDGES]
     names = [f"below {cm[0]} cm", *(f"{a}-{b} cm" for a, b in zip(cm, cm[1:])), f"{cm[-1]} cm and up"]
-    for band, i in zip(names, (np.digitize(rise, EDGES) == k for k in range(len(names))), strict=True):
+    masks = (np.digitize(rise, EDGES) == k for k in range(len(names)))
+    return shares(source, step, "goal_height", zip(names, masks, strict=True), success, success_any)
+
+
+def shares(source, step, column, groups, success, success_any):
+    """One row per (name, episode mask) of groups that holds an episode: its episodes, the share ending at the goal,
+    and the share at it at any step; the name in `column`."""
+    rows = []
+    for name, i in groups:
         if i.any():
-            rows.append(dict(source=source, global_step=step, goal_height=band, episodes=int(i.sum())))
+            rows.append(dict(source=source, global_step=step, **{column: name}, episodes=int(i.sum())))
             rows[-1] |= dict(at_goal_end=float(success[i].mean()), at_goal_any=float(success_any[i].mean()))
     return rows
+
+
+def shares_line(rows, column):
+    """shares' rows as one printed line: `name share of episodes, ...`."""
+    return ", ".join(f"{r[column]} {r['at_goal_end']:.2f} of {r['episodes']}" for r in rows)
 
 
 CLIPPED = ("neither clipped", "object's input clipped", "goal's input clipped", "both clipped")
@@ -133,12 +146,8 @@ def clipped_at_goal(goal, norm):
 def by_clip(source, step, obj, own, success, success_any):
     """Per class of CLIPPED (from clipped_at_goal's two masks): episodes, the share ending at the goal, and the share
     at it at any step."""
-    rows = []
-    for name, i in zip(CLIPPED, (~obj & ~own, obj & ~own, ~obj & own, obj & own), strict=True):
-        if i.any():
-            rows.append(dict(source=source, global_step=step, goal=name, episodes=int(i.sum())))
-            rows[-1] |= dict(at_goal_end=float(success[i].mean()), at_goal_any=float(success_any[i].mean()))
-    return rows
+    masks = (~obj & ~own, obj & ~own, ~obj & own, obj & own)
+    return shares(source, step, "goal", zip(CLIPPED, masks, strict=True), success, success_any)
 
 
 def replay(ph, cfg, actor, norm, n_episodes, seed):
@@ -207,15 +216,11 @@ def main(argv=None):
                 mean, std, clip = map(np.asarray, norm[0])
                 top = float(mean[5] + clip[5] * std[5] - ep.ag[:, 0, 2].mean())  # obs[5]: the object's height
                 heights += [h | dict(height_input_saturates=top) for h in mine]
-                bands = ", ".join(f"{h['goal_height']} {h['at_goal_end']:.2f} of {h['episodes']}" for h in mine)
-                print(f"  by the goal's height above the table: {bands}")
+                print(f"  by the goal's height above the table: {shares_line(mine, 'goal_height')}")
                 print(f"  the object's height, standardised, reaches the clip {top * 100:.0f} cm above the table")
             mine = by_clip(path, step, *clipped_at_goal(ep.goal, norm), ep.success, ep.success_any)
             clips += mine
-            print(
-                "  by the inputs' clip at the goal: "
-                + ", ".join(f"{c['goal']} {c['at_goal_end']:.2f} of {c['episodes']}" for c in mine)
-            )
+            print(f"  by the inputs' clip at the goal: {shares_line(mine, 'goal')}")
         if args.out:
             write_table(args.out, rows, COLUMNS, 4)
             if heights:

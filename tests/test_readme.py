@@ -3,6 +3,7 @@ benchmarks/README.md parses with the script's own parser (a renamed or removed f
 takes, fails here), each script's `--help` exits 0, every image the READMEs show exists, and every link within the
 repository reaches a file and, with a #fragment, one of that Markdown file's headings."""
 
+import functools
 import importlib
 import os
 import re
@@ -136,6 +137,7 @@ def test_the_readme_states_ppgi_her_defaults_as_the_script_resolves_them():
     assert thesis[1].batch_size == int(re.search(r"batch 4096 / FetchReach (\d+),", text).group(1))
 
 
+@functools.cache  # read once per file, however many links point into it
 def heading_anchors(path):
     """The #fragments of a Markdown file's headings as GitHub makes them: lower case, each character other than a
     letter, digit, `_`, `-` or space dropped, spaces made `-`, a repeated one suffixed -1, -2, ..."""
