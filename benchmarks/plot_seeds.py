@@ -35,6 +35,16 @@ def evals(path, metric, label_by=("seed",)):
     return seed, [(int(r["global_step"]), float(r["wall_time"]) / 60, float(r[metric])) for r in rows if r[metric]]
 
 
+def copy_name(path):
+    """--copy-csv-to's name for a run's progress.csv: seed<N>.csv by its config.json, else the file's own name."""
+    config = os.path.join(os.path.dirname(path), "config.json")
+    if os.path.basename(path) == "progress.csv" and os.path.exists(config):
+        import json  # noqa: PLC0415
+
+        return f"seed{json.load(open(config))['seed']}.csv"
+    return os.path.basename(path)
+
+
 def holds_from(points, threshold):
     """The first evaluation from which every later one is >= threshold (None if the last one is below)."""
     i = len(points)
@@ -59,12 +69,17 @@ def main(argv=None):
         except (OSError, KeyError, ValueError) as e:
             print(f"plot_seeds.py: error: cannot read {a.metric} from {path}: {e}", file=sys.stderr)
             return 2
+    copies = [copy_name(path) for path, *_ in runs] if a.copy_csv_to else []
+    clash = next((n for n in copies if copies.count(n) > 1), None)
+    if clash:  # two seeds' copies under one name: the second would overwrite the first
+        print(f"plot_seeds.py: error: --copy-csv-to would write two runs as {clash}; copy them apart", file=sys.stderr)
+        return 2
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     head = ["seed", "steps (min) to 0.5", "steps (min) to 0.9", "final", "least after first 0.9"]
     head += ["evals >= 0.8 after it", "steps after it", ">= 0.8 from (min) on", "last step (min)"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
-    for path, seed, pts in runs:
+    for i, (path, seed, pts) in enumerate(runs):
         name = os.path.basename(path) if seed is None else seed
         if not pts:
             print(f"| {name} | no evaluation yet |" + " |" * (len(head) - 2))
@@ -87,7 +102,7 @@ def main(argv=None):
         print(f"| {name} | {cells[0]} | {cells[1]} | {pts[-1][2]:.2f} | {after} | {share} | {span} | {hold} | {last} |")
         if a.copy_csv_to:
             os.makedirs(a.copy_csv_to, exist_ok=True)
-            shutil.copy(path, os.path.join(a.copy_csv_to, f"seed{seed}.csv"))
+            shutil.copy(path, os.path.join(a.copy_csv_to, copies[i]))
     for ax, xlabel in zip(axes, ("env steps", "minutes (wall clock)"), strict=True):
         ax.set_xlabel(xlabel)
         ax.set_ylabel(a.metric)

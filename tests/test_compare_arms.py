@@ -1,6 +1,6 @@
 """benchmarks/compare_arms.py: a steady arm and a swinging arm are told apart by every steadiness column, the
 window reads only the end of each run, and bad input is one line and exit code 2; plot_seeds.py names each committed
-copy by its file."""
+copy by its file, and copies each run as its seed, refusing two under one name."""
 
 import os
 import sys
@@ -108,3 +108,27 @@ def test_plot_seeds_names_a_committed_copy_by_its_file(tmp_path):
     ]:
         (tmp_path / name).write_text(rows)
         assert plot_seeds.evals(str(tmp_path / name), "eval/success_rate") == (seed, [(10_000, 1.0, 0.5)])
+
+
+def test_plot_seeds_copies_each_run_as_its_seed_and_refuses_two_under_one_name(tmp_path):
+    """--copy-csv-to names a run's copy by its config's seed, whatever --label-by prints (her_k 16 is no file name);
+    two runs of one seed would overwrite each other, so that is one line, exit code 2, and nothing written."""
+    rows = "global_step,wall_time,eval/success_rate\n10000,60.0,0.5\n"
+    runs = []
+    for name, seed in [("a", 1), ("b", 2), ("c", 1)]:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(f'{{"seed": {seed}, "her_k": 16}}')
+        (tmp_path / name / "progress.csv").write_text(rows)
+        runs.append(str(tmp_path / name / "progress.csv"))
+    script, out = os.path.join(ROOT, "benchmarks", "plot_seeds.py"), tmp_path / "copies"
+    args = lambda *paths: [str(tmp_path / "o.png"), *paths, "--copy-csv-to", str(out), "--label-by", "seed,her_k"]
+    p = run_script(script, args(*runs[:2]), tmp_path, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert sorted(os.listdir(out)) == ["seed1.csv", "seed2.csv"] and "| seed 1, her_k 16 |" in p.stdout
+    for f in out.iterdir():
+        f.unlink()
+    (tmp_path / "o.png").unlink()
+    p = run_script(script, args(*runs), tmp_path, timeout=60)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "two runs as seed1.csv" in lines[0], p.stderr
+    assert not os.listdir(out) and not (tmp_path / "o.png").exists()
