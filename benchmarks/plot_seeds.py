@@ -7,6 +7,8 @@ it stays >= 0.8.
 """
 
 import argparse
+import functools
+import json
 import os
 import re
 import shutil
@@ -19,14 +21,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
+@functools.cache  # evals and copy_name both ask; read once
+def run_config(path):
+    """The config.json beside a CSV (a run folder's), or None."""
+    config = os.path.join(os.path.dirname(path), "config.json")
+    return json.load(open(config)) if os.path.exists(config) else None
+
+
 def evals(path, metric, label_by=("seed",)):
     rows = read_progress(path)
     seed = None
-    config = os.path.join(os.path.dirname(path), "config.json")
-    if os.path.exists(config):
-        import json  # noqa: PLC0415
-
-        cfg = json.load(open(config))
+    if (cfg := run_config(path)) is not None:
         seed = ", ".join(f"{k} {cfg.get(k)}" for k in label_by) if label_by != ("seed",) else cfg.get("seed")
     elif m := re.fullmatch(r"(?:(\w+?)_)?seed(\d+)(?:_(\w+))?\.csv", os.path.basename(path)):
         # seed<N>.csv: --copy-csv-to's; seed<N>_rerun.csv, <arm>_seed<N>.csv: another run, or a screen's
@@ -37,11 +42,8 @@ def evals(path, metric, label_by=("seed",)):
 
 def copy_name(path):
     """--copy-csv-to's name for a run's progress.csv: seed<N>.csv by its config.json, else the file's own name."""
-    config = os.path.join(os.path.dirname(path), "config.json")
-    if os.path.basename(path) == "progress.csv" and os.path.exists(config):
-        import json  # noqa: PLC0415
-
-        return f"seed{json.load(open(config))['seed']}.csv"
+    if os.path.basename(path) == "progress.csv" and "seed" in (run_config(path) or {}):
+        return f"seed{run_config(path)['seed']}.csv"
     return os.path.basename(path)
 
 
