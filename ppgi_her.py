@@ -99,8 +99,8 @@ class Args:
     """how the policy's Q-term states are drawn from B (Alg. 2 line 20): uniformly, or the newest M"""
     her: bool = True
     """relabel the replay buffer with hindsight goals (Alg. 1, future strategy); --no-her for Fig. 8b"""
-    her_k: int = 8
-    """future goals per transition K: a sampled transition is relabelled with probability 1 - 1/(1+K)"""
+    her_k: Annotated[int | None, unset("INT", "per task")] = None
+    """future goals per transition K (relabel probability 1 - 1/(1+K)): 8; PickAndPlace 16 (measured there, README)"""
     gamma: Annotated[float | None, unset("FLOAT", "per task")] = None
     """discount: 0.99 (the thesis); PickAndPlace, Slide 0.98 (DDPG+HER's: the thesis' values learn neither task)"""
     gae_lambda: float = 0.95
@@ -163,8 +163,8 @@ class Args:
     """standardise the networks' inputs by running mean and std (App. A.4); --no-normalise is Fig. 15's ablation"""
     norm_clip: float = 5.0
     """clip of the networks' standardised inputs, +-norm-clip (App. A.4 and the HER code's clip_range: 5)"""
-    norm_clip_positions: Annotated[float | None, unset("FLOAT", "--norm-clip")] = None
-    """ours: the clip of the standardised positions (gripper, object, object - gripper; goal), the rest --norm-clip"""
+    norm_clip_positions: Annotated[float | None, unset("FLOAT", "per task")] = None
+    """ours: clip of the standardised positions (gripper, object, their gap; goal): --norm-clip; PickAndPlace 10"""
     strong_exploration: bool = True
     """Appendix A.5: with probability --random-eps a uniform random action, else a Gaussian sample, std --noise-eps"""
     random_eps: Annotated[float | None, unset("FLOAT", "per task")] = None
@@ -207,16 +207,18 @@ def cli_defaults(argv) -> Args:
 # Q_w's size, gamma and App. A.5's exploration: the thesis' on FetchReach and FetchPush, DDPG + HER's on PickAndPlace
 # and Slide, where with the thesis' PickAndPlace only pushes (best 0.54 in 600k steps) and Slide learns nothing (0.10);
 # budgets that their published curves need. --thesis-settings keeps the thesis' values on every task.
-THESIS_TASK = dict(critic_width=100, critic_depth=2, gamma=0.99, random_eps=0.2, noise_eps=0.6)
-HARD_TASK = dict(critic_width=256, critic_depth=3, gamma=0.98, random_eps=0.3, noise_eps=0.2)
-BUDGETS = dict(FetchReach=20_000, FetchPickAndPlace=1_000_000, FetchSlide=2_000_000)  # the others 600k
+THESIS_TASK = dict(critic_width=100, critic_depth=2, gamma=0.99, random_eps=0.2, noise_eps=0.6, her_k=8)
+HARD_TASK = THESIS_TASK | dict(critic_width=256, critic_depth=3, gamma=0.98, random_eps=0.3, noise_eps=0.2)
+# PickAndPlace's goals reach 45 cm up, many stds of the table-bound object's height: at the clip of 5 the high goals
+# were the ones missed; at 10, with K = 16, three seeds hold 0.9 once they pass it, 0.3M past 1M.
+TASKS = dict(FetchPickAndPlace=HARD_TASK | dict(her_k=16, norm_clip_positions=10.0), FetchSlide=HARD_TASK)
+BUDGETS = dict(FetchReach=20_000, FetchPickAndPlace=1_300_000, FetchSlide=2_000_000)  # the others 600k
 
 
 def resolve_args(args: Args) -> Args:
     """The env id that runs, the per-task defaults (Sec. 6.3) and the checks that need the task."""
     env_id = resolve_env_id(args.env_id)
     reach, E, T = env_id.startswith("FetchReach"), args.episodes_per_cycle, gym.spec(env_id).max_episode_steps
-    hard = env_id.startswith(("FetchPickAndPlace", "FetchSlide")) and not args.thesis_settings
     num_envs = args.num_envs or max(d for d in range(1, min(E, os.cpu_count() or 1) + 1) if E % d == 0)
     if args.thesis_settings:  # batch: 4 MPI workers x 256 / 1024; epochs of 10 / 16 cycles; 100 (Reach 80), Sec. 6.3.3
         batch_size, cycles, total = (1024, 10, 2_000_000) if reach else (4096, 16, 4_000_000)
@@ -224,8 +226,9 @@ def resolve_args(args: Args) -> Args:
         batch_size, cycles = 1024, (2000 if reach else 10_000) // (E * T) or 1
         total = BUDGETS.get(env_id.split("-")[0], 600_000)
     total = args.total_timesteps or total
-    task = {k: getattr(args, k) for k in THESIS_TASK}  # as given; the task's values where not
-    task |= {k: v for k, v in (HARD_TASK if hard else THESIS_TASK).items() if task[k] is None}
+    own = THESIS_TASK if args.thesis_settings else TASKS.get(env_id.split("-")[0], THESIS_TASK)
+    task = {k: getattr(args, k) for k in own}  # as given; the task's values where not
+    task |= {k: v for k, v in own.items() if task[k] is None}
     for bad, msg in [
         (args.clip_target and task["gamma"] >= 1, "--clip-target needs --gamma below 1"),
         (args.kl_stop == "ppo" and args.mix == "sum", "--kl-stop ppo needs --mix update: an Adam per term"),
