@@ -112,18 +112,21 @@ def test_the_readme_states_ppgi_her_defaults_as_the_script_resolves_them():
     row = got(r"\| (\d+) x 50 steps per cycle, an epoch every (\d+)k steps \(FetchReach (\d+)k\), N = M = (\d+)")
     assert row == [push.episodes_per_cycle, steps(push), steps(reach), push.batch_size]
     # "- On FetchPickAndPlace and FetchSlide, DDPG + HER's critic 3 x 256, gamma 0.98 and exploration 0.3 / 0.2 (...),
-    # 1M and 2M steps. With the thesis' 2 x 100, 0.99 and 0.2 / 0.6, ..."
+    # 1.3M and 2M steps; on FetchPickAndPlace also HER's K at 16 and the positions' input clip at 10 stds (...). With
+    # the thesis' 2 x 100, 0.99 and 0.2 / 0.6, ..."
     m = re.search(
         r"- On FetchPickAndPlace and FetchSlide, DDPG \+ HER's critic (\d+) x (\d+), gamma ([\d.]+) and exploration "
-        r"([\d.]+) / ([\d.]+) .*?, (\d+)M and (\d+)M steps\. "
+        r"([\d.]+) / ([\d.]+) .*?, ([\d.]+)M and ([\d.]+)M steps; on FetchPickAndPlace also HER's K at (\d+) and "
+        r"the positions' input clip at (\d+) stds .*?\. "
         r"With the thesis' (\d+) x (\d+), ([\d.]+) and ([\d.]+) / ([\d.]+),",
         text,
     )
-    d, w, g, r, n, pnp_total, slide_total, td, tw, tg, tr, tn = (float(x) for x in m.groups())
+    d, w, g, r, n, pnp_total, slide_total, k, clip, td, tw, tg, tr, tn = (float(x) for x in m.groups())
     pnp, slide = (H.resolve_args(H.Args(env_id=e)) for e in ("FetchPickAndPlace-v4", "FetchSlide-v4"))
     for a in pnp, slide:
         assert (a.critic_depth, a.critic_width, a.gamma, a.random_eps, a.noise_eps) == (d, w, g, r, n)
     assert (pnp.total_timesteps, slide.total_timesteps) == (pnp_total * 10**6, slide_total * 10**6)
+    assert (pnp.her_k, pnp.norm_clip_positions) == (k, clip) and (push.her_k, slide.her_k) == (8, 8)
     assert (push.critic_depth, push.critic_width, push.gamma, push.random_eps, push.noise_eps) == (td, tw, tg, tr, tn)
     # --thesis-settings: "50-episode cycles, batch 4096 as its 4 MPI workers x 1024, ..., 2M steps"
     t_cycle, t_batch, t_total = got(
