@@ -100,7 +100,7 @@ class Args:
     her: bool = True
     """relabel the replay buffer with hindsight goals (Alg. 1, future strategy); --no-her for Fig. 8b"""
     her_k: Annotated[int | None, unset("INT", "per task")] = None
-    """future goals per transition K (relabel probability 1 - 1/(1+K)): 8; PickAndPlace 16 (measured there, README)"""
+    """future goals per transition K (relabelled: 1 - 1/(1+K)): 8; PickAndPlace 16 (ahead of 8 there; README)"""
     gamma: Annotated[float | None, unset("FLOAT", "per task")] = None
     """discount: 0.99 (the thesis); PickAndPlace, Slide 0.98 (DDPG+HER's: the thesis' values learn neither task)"""
     gae_lambda: float = 0.95
@@ -164,7 +164,7 @@ class Args:
     norm_clip: float = 5.0
     """clip of the networks' standardised inputs, +-norm-clip (App. A.4 and the HER code's clip_range: 5)"""
     norm_clip_positions: Annotated[float | None, unset("FLOAT", "per task")] = None
-    """ours: clip of the standardised positions (gripper, object, their gap; goal): --norm-clip; PickAndPlace 10"""
+    """ours: clip of the standardised positions (gripper, object, gap; goal): --norm-clip; PickAndPlace 10 (45 cm up)"""
     strong_exploration: bool = True
     """Appendix A.5: with probability --random-eps a uniform random action, else a Gaussian sample, std --noise-eps"""
     random_eps: Annotated[float | None, unset("FLOAT", "per task")] = None
@@ -204,13 +204,12 @@ def cli_defaults(argv) -> Args:
     return replace(Args(), **THESIS_SETTINGS) if "--thesis-settings" in argv else Args()
 
 
-# Q_w's size, gamma and App. A.5's exploration: the thesis' on FetchReach and FetchPush, DDPG + HER's on PickAndPlace
-# and Slide, where with the thesis' PickAndPlace only pushes (best 0.54 in 600k steps) and Slide learns nothing (0.10);
-# budgets that their published curves need. --thesis-settings keeps the thesis' values on every task.
+# Per task, Q_w's size, gamma, App. A.5's exploration and HER's K: the thesis' on FetchReach and FetchPush, DDPG + HER's
+# on PickAndPlace and Slide (at the thesis' PickAndPlace only pushes, best 0.54 in 600k steps; Slide learns nothing).
+# PickAndPlace's goals reach 45 cm up, past +-5 stds of the object's mostly table-bound height: at K = 16 and the
+# positions' clip at 10, seeds 1-3 hold 0.9 (SEED3). --thesis-settings keeps the thesis' values on every task.
 THESIS_TASK = dict(critic_width=100, critic_depth=2, gamma=0.99, random_eps=0.2, noise_eps=0.6, her_k=8)
 HARD_TASK = THESIS_TASK | dict(critic_width=256, critic_depth=3, gamma=0.98, random_eps=0.3, noise_eps=0.2)
-# PickAndPlace's goals reach 45 cm up, many stds of the table-bound object's height: at the clip of 5 the high goals
-# were the ones missed; at 10, with K = 16, three seeds hold 0.9 once they pass it, 0.3M past 1M.
 TASKS = dict(FetchPickAndPlace=HARD_TASK | dict(her_k=16, norm_clip_positions=10.0), FetchSlide=HARD_TASK)
 BUDGETS = dict(FetchReach=20_000, FetchPickAndPlace=1_300_000, FetchSlide=2_000_000)  # the others 600k
 

@@ -96,7 +96,8 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # input reached it 27 cm above the table at 610k steps, where its goals reach 45 cm and those above 30 cm were missed.
 # 0 / 0 / +9: --norm-clip-positions and norm_of, the one place a run's inputs get their clips (train, evaluate_model
 # and the benchmark tools): at 5 FetchPickAndPlace's goals above 30 cm were the ones missed at 1M steps.
-CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 952}
+# 0 / 0 / +2: FetchPickAndPlace's own HER K and positions' clip (TASKS): at 5 its goals above 30 cm were missed.
+CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 954}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
