@@ -419,9 +419,9 @@ def test_nu_annealing_at_the_defaults_ends_within_the_budget():
 
 def test_the_hard_tasks_take_ddpg_hers_critic_gamma_and_exploration_and_given_flags_win():
     """FetchPickAndPlace and FetchSlide default to DDPG + HER's Q_w (3 x 256), gamma 0.98 and exploration (0.3, 0.2)
-    over 1.3M / 2M steps, PickAndPlace with K = 16 and the positions' clip at 10; FetchPush and FetchReach keep the thesis'
-    (2 x 100, 0.99, App. A.5's 0.2, 0.6) and K = 8, their positions clipped at --norm-clip; --thesis-settings keeps the
-    thesis' on every task, and a flag given wins over either."""
+    over 1.3M / 2M steps, PickAndPlace with K = 16 and the positions' clip at 10; FetchPush and FetchReach keep the
+    thesis' (2 x 100, 0.99, App. A.5's 0.2, 0.6) and K = 8, their positions clipped at --norm-clip; --thesis-settings
+    keeps the thesis' on every task, and a flag given wins over either."""
     keys = "critic_width critic_depth gamma random_eps noise_eps her_k norm_clip_positions total_timesteps".split()
     got = lambda a: tuple(getattr(H.resolve_args(a), k) for k in keys)
     assert got(H.Args(env_id="FetchPush-v4")) == (100, 2, 0.99, 0.2, 0.6, 8, None, 600_000)
