@@ -945,6 +945,10 @@ def load_run(args: Args, given):
         raise UsageError(f"{path} is another run's checkpoint: {why}")
     total = args.total_timesteps if extend else cfg["total_timesteps"]
     args = check_args(Args(**{k: cfg[k] for k in names} | dict(total_timesteps=total)))
+    k = next((k for k in names if k != "total_timesteps" and getattr(args, k) != cfg[k]), None)
+    if k:  # resolved again, a config gives itself back, unless a default has moved since: that would change the run
+        moved = f"its {k} {cfg[k]!r} now resolves to {getattr(args, k)!r}"
+        raise UsageError(f"{run_dir}/config.json was written by another version of {SCRIPT}: {moved}")
     step, end = saved["global_step"], args.total_timesteps // steps_per_round(args) * steps_per_round(args)
     if step >= end:
         more = f"--total-timesteps {total} does not extend {run_dir}, which is at step {step} already"

@@ -1,5 +1,9 @@
 """Unit tests of ppgi_her.py's pure pieces: HER sampling, normaliser, GAE, the interpolated policy loss."""
 
+import json
+import pickle
+from dataclasses import asdict
+
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -435,6 +439,25 @@ def test_the_hard_tasks_take_ddpg_hers_critic_gamma_and_exploration_and_given_fl
     given |= dict(norm_clip_positions=3.0, total_timesteps=5000)
     for env_id in ("FetchPush-v4", "FetchPickAndPlace-v4", "FetchSlide-v4"):
         assert got(H.Args(env_id=env_id, **given)) == tuple(given.values())
+
+
+def test_resume_refuses_a_config_whose_defaults_have_moved_since(tmp_path):
+    """--resume re-resolves the run's config.json: a value stored as unset that now resolves otherwise (a
+    FetchPickAndPlace run from before its positions' clip became 10 stored None, meaning --norm-clip's 5) would change
+    the run's learning mid-way, so it is refused in one line; the same run as written today resumes."""
+    cfg = asdict(H.resolve_args(H.Args(env_id="FetchPickAndPlace-v4", exp_name="old"))) | dict(script=H.SCRIPT)
+    assert cfg["norm_clip_positions"] == 10.0
+    for clip, ok in (None, False), (10.0, True):
+        run = tmp_path / f"clip{clip}"
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps(cfg | dict(norm_clip_positions=clip)))
+        saved = dict(script=H.SCRIPT, config=cfg | dict(norm_clip_positions=clip), global_step=0)
+        (run / H.CHECKPOINT).write_bytes(pickle.dumps(saved))
+        if ok:
+            assert H.load_run(H.Args(resume=str(run)), ["--resume"])[0].norm_clip_positions == 10.0
+        else:
+            with pytest.raises(H.UsageError, match="another version of ppgi_her.py: its norm_clip_positions None now"):
+                H.load_run(H.Args(resume=str(run)), ["--resume"])
 
 
 def test_an_nu_end_the_run_never_reaches_is_refused():
