@@ -100,7 +100,7 @@ class Args:
     her: bool = True
     """relabel the replay buffer with hindsight goals (Alg. 1, future strategy); --no-her for Fig. 8b"""
     her_k: Annotated[int | None, unset("INT", "per task")] = None
-    """future goals per transition K (relabelled: 1 - 1/(1+K)): 8; PickAndPlace 16 (ahead of 8 there; README)"""
+    """future goals per transition K (relabelled: 1 - 1/(1+K)): 8; PickAndPlace 16 (with clip 10 it holds 0.9)"""
     gamma: Annotated[float | None, unset("FLOAT", "per task")] = None
     """discount: 0.99 (the thesis); PickAndPlace, Slide 0.98 (DDPG+HER's: the thesis' values learn neither task)"""
     gae_lambda: float = 0.95
@@ -206,8 +206,8 @@ def cli_defaults(argv) -> Args:
 
 # Per task, Q_w's size, gamma, App. A.5's exploration and HER's K: the thesis' on FetchReach and FetchPush, DDPG + HER's
 # on PickAndPlace and Slide (at the thesis' PickAndPlace only pushes, best 0.54 in 600k steps; Slide learns nothing).
-# PickAndPlace's goals reach 45 cm up, past +-5 stds of the object's mostly table-bound height: at K = 16 and the
-# positions' clip at 10, seeds 1-3 hold 0.9 (SEED3). --thesis-settings keeps the thesis' values on every task.
+# PickAndPlace's goals reach 45 cm up, past +-5 stds of the object's mostly table-bound height: at K = 16 and its
+# positions' clip at 10, seeds 1-3 pass 0.9 by 810k and hold it to 1.3M. --thesis-settings keeps the thesis' values.
 THESIS_TASK = dict(critic_width=100, critic_depth=2, gamma=0.99, random_eps=0.2, noise_eps=0.6, her_k=8)
 HARD_TASK = THESIS_TASK | dict(critic_width=256, critic_depth=3, gamma=0.98, random_eps=0.3, noise_eps=0.2)
 TASKS = dict(FetchPickAndPlace=HARD_TASK | dict(her_k=16, norm_clip_positions=10.0), FetchSlide=HARD_TASK)
