@@ -211,6 +211,7 @@ def resolve_env_id(env_id: str) -> str:
 
 
 SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU rendering costs ~25 ms a frame at 240
+EVAL_SEED_OFFSET = 10_000  # evaluation's envs are seeded seed + 10_000, training's seed + i: no episode in common
 
 
 class Resumable(gym.Wrapper):
@@ -374,9 +375,9 @@ def model_like(env_id, config):
 
 
 def evaluate_model(env_id, config, model, seed, n_episodes):
-    """What --save-model records and --eval-model repeats: evaluation on an env seeded `seed` (config: unused here)."""
+    """What --save-model records and --eval-model repeats: `seed`'s evaluation episodes (config: unused here)."""
     env = make_env(env_id)()
-    env.reset(seed=seed)
+    env.reset(seed=seed + EVAL_SEED_OFFSET)
     return evaluate(env, model[0], n_episodes)
 
 
@@ -654,7 +655,7 @@ def train(args: Args, run):
     # SAME_STEP autoreset: the final obs of an episode comes in info["final_obs"]. The env processes fork first.
     envs, obs = make_vector_env(args.env_id, args.num_envs, args.seed, gym.vector.AutoresetMode.SAME_STEP)
     eval_env = make_env(args.env_id, render=args.capture_video)()
-    eval_env.reset(seed=args.seed + 10_000)
+    eval_env.reset(seed=args.seed + EVAL_SEED_OFFSET)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     rng = np.random.default_rng(args.seed)
     key, model_key = jax.random.split(jax.random.PRNGKey(args.seed))
@@ -756,6 +757,11 @@ def exit_now(signum, frame=None):
     os._exit(128 + signum)
 
 
+def check_seed(seed):
+    if not 0 <= seed < 2**32:  # JAX keys hold 32 bits: larger seeds would collide
+        raise UsageError(f"--seed must be in [0, 2^32), got {seed}")
+
+
 def check_args(args: Args) -> Args:
     """The range tables, the script's own checks and defaults (resolve_args), then what the extras need."""
     NOTICES.clear()
@@ -766,8 +772,7 @@ def check_args(args: Args) -> Args:
                 raise UsageError(
                     f"--{name.replace('_', '-')} must be {what}{'' if math.isfinite(v) else ' and finite'}, got {v}"
                 )
-    if not 0 <= args.seed < 2**32:  # JAX keys hold 32 bits: larger seeds would collide
-        raise UsageError(f"--seed must be in [0, 2^32), got {args.seed}")
+    check_seed(args.seed)
     if not re.fullmatch(r"[\w.+-]{1,64}", args.exp_name) or set(args.exp_name) == {"."}:  # one folder name
         raise UsageError(
             f"--exp-name must be 1-64 letters, digits or ._+- (it names the run folder), got {args.exp_name!r}"
@@ -918,6 +923,8 @@ class Run(contextlib.ExitStack):
         every, last = self.args.checkpoint_every, step >= self.total
         if self.signum or (every and (last or (epoch_end and (epoch + 1) % every == 0))):
             tree, host, model = snapshot()
+            self.writer.flush()  # the rows up to here on disk first: resumed, TensorBoard purges what comes after
+            os.fsync(self.csv.fileno())
             arrays = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))]
             state = dict(script=SCRIPT, config=asdict(self.args), global_step=step, elapsed=time.time() - self.start)
             state |= dict(progress_bytes=os.path.getsize(self.csv.name), columns=self.columns, host=host, arrays=arrays)
@@ -982,6 +989,9 @@ def load_run(args: Args, given):
     if k:  # resolved again, a config gives itself back, unless a default has moved since: that would change the run
         moved = f"its {k} {cfg[k]!r} now resolves to {getattr(args, k)!r}"
         raise UsageError(f"{run_dir}/config.json was written by another version of {SCRIPT}: {moved}")
+    progress = os.path.join(run_dir, "progress.csv")  # cut back to the checkpoint's rows on resume: they must be there
+    if not os.path.isfile(progress) or os.path.getsize(progress) < saved["progress_bytes"]:
+        raise UsageError(f"{progress} is missing or shorter than its checkpoint: the rows it continues are lost")
     step, end = saved["global_step"], args.total_timesteps // steps_per_round(args) * steps_per_round(args)
     if step >= end:
         more = f"--total-timesteps {total} does not extend {run_dir}, which is at step {step} already"
@@ -997,6 +1007,7 @@ def evaluate_saved(args: Args, given):
         own = "--eval-model uses its run's config.json (only --seed, --n-eval-episodes apply)"
         raise UsageError(f"{own}; drop {ignored[0]}")
     path, n = args.eval_model, args.n_eval_episodes
+    check_seed(args.seed)
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
     if not n > 0:

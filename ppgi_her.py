@@ -82,7 +82,7 @@ class Args:
     # Sec. 5.3, 6.3, App. A.3 and its code: also no target clip, action penalty or strong exploration, 10-episode
     # evaluations every 16 (FetchReach 10) cycles. Without it the defaults are those measured on FetchPush (README).
     thesis_settings: bool = False
-    """the thesis' settings as defaults (50-episode cycles, batch 4096, --mix sum, trained sigma, 4M steps; Reach 2M)"""
+    """the thesis' settings as defaults (50-episode cycles, --mix sum, trained sigma; batch 4096, 4M; Reach 1024, 2M)"""
 
     # Algorithm 2 / Sec. 5.3
     nu: Annotated[float | None, unset("FLOAT", "per task")] = None
@@ -146,7 +146,7 @@ class Args:
     v_iters: int = 40
     """full-batch V steps per cycle (the original HER code used 40; Appendix A.3 says 80)"""
     policy_std: float = 0.4
-    """initial std of the Gaussian policy (Sec. 6.3.3 found 0.4 best; the original code started at exp(-0.9))"""
+    """initial std of the Gaussian policy (Sec. 6.3.2 found 0.4 best; the original code started at exp(-0.9))"""
     critic_width: Annotated[int | None, unset("INT", "per task")] = None
     """units per hidden layer of Q_w: 100 (the thesis); PickAndPlace, Slide 256 (DDPG+HER's, the reason in --gamma)"""
     critic_depth: Annotated[int | None, unset("INT", "per task")] = None
@@ -273,6 +273,7 @@ def resolve_env_id(env_id: str) -> str:
 
 
 SIGNALS, VIDEO_SIZE = (signal.SIGINT, signal.SIGTERM), 240  # pixels: CPU rendering costs ~25 ms a frame at 240
+EVAL_SEED_OFFSET = 10_000  # evaluation's envs are seeded seed + 10_000, training's seed + i: no episode in common
 
 
 class Resumable(gym.Wrapper):
@@ -519,8 +520,8 @@ def model_like(env_id, config):
 
 
 def evaluate_model(env_id, config, model, seed, n_episodes):
-    """What --save-model records and --eval-model repeats: evaluation on an env seeded `seed`, at the run's clip."""
-    envs, _ = make_vector_env(env_id, 1, seed, gym.vector.AutoresetMode.DISABLED)
+    """What --save-model records and --eval-model repeats: `seed`'s evaluation episodes, at the run's clip."""
+    envs, _ = make_vector_env(env_id, 1, seed + EVAL_SEED_OFFSET, gym.vector.AutoresetMode.DISABLED)
     actor, _, obs_stats, goal_stats = model
     norm, T = norm_of(config, obs_stats, goal_stats), gym.spec(env_id).max_episode_steps
     return evaluate(envs, actor, norm, n_episodes, T)
@@ -849,9 +850,9 @@ def train(args: Args, run):
     # Fixed 50-step episodes, all envs reset together: no autoreset. The env processes fork before JAX starts.
     mode = gym.vector.AutoresetMode.DISABLED
     envs, _ = make_vector_env(args.env_id, args.num_envs, args.seed, mode)
-    eval_envs, _ = make_vector_env(args.env_id, args.num_envs, args.seed + 10_000, mode, args.capture_video)
+    eval_envs, _ = make_vector_env(args.env_id, args.num_envs, args.seed + EVAL_SEED_OFFSET, mode, args.capture_video)
     eval_env = make_env(args.env_id)()  # evaluation's episodes are this env's in a row; eval_envs play them
-    eval_env.reset(seed=args.seed + 10_000)
+    eval_env.reset(seed=args.seed + EVAL_SEED_OFFSET)
     compute_reward = eval_env.unwrapped.compute_reward  # stateless, vectorised over a batch
     (obs_dim, goal_dim), act_dim = env_dims(envs.single_observation_space), envs.single_action_space.shape[0]
     sizes = (args.critic_width, args.critic_depth), (args.policy_width, args.policy_depth)
@@ -970,6 +971,11 @@ def exit_now(signum, frame=None):
     os._exit(128 + signum)
 
 
+def check_seed(seed):
+    if not 0 <= seed < 2**32:  # JAX keys hold 32 bits: larger seeds would collide
+        raise UsageError(f"--seed must be in [0, 2^32), got {seed}")
+
+
 def check_args(args: Args) -> Args:
     """The range tables, the script's own checks and defaults (resolve_args), then what the extras need."""
     NOTICES.clear()
@@ -980,8 +986,7 @@ def check_args(args: Args) -> Args:
                 raise UsageError(
                     f"--{name.replace('_', '-')} must be {what}{'' if math.isfinite(v) else ' and finite'}, got {v}"
                 )
-    if not 0 <= args.seed < 2**32:  # JAX keys hold 32 bits: larger seeds would collide
-        raise UsageError(f"--seed must be in [0, 2^32), got {args.seed}")
+    check_seed(args.seed)
     if not re.fullmatch(r"[\w.+-]{1,64}", args.exp_name) or set(args.exp_name) == {"."}:  # one folder name
         raise UsageError(
             f"--exp-name must be 1-64 letters, digits or ._+- (it names the run folder), got {args.exp_name!r}"
@@ -1132,6 +1137,8 @@ class Run(contextlib.ExitStack):
         every, last = self.args.checkpoint_every, step >= self.total
         if self.signum or (every and (last or (epoch_end and (epoch + 1) % every == 0))):
             tree, host, model = snapshot()
+            self.writer.flush()  # the rows up to here on disk first: resumed, TensorBoard purges what comes after
+            os.fsync(self.csv.fileno())
             arrays = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))]
             state = dict(script=SCRIPT, config=asdict(self.args), global_step=step, elapsed=time.time() - self.start)
             state |= dict(progress_bytes=os.path.getsize(self.csv.name), columns=self.columns, host=host, arrays=arrays)
@@ -1196,6 +1203,9 @@ def load_run(args: Args, given):
     if k:  # resolved again, a config gives itself back, unless a default has moved since: that would change the run
         moved = f"its {k} {cfg[k]!r} now resolves to {getattr(args, k)!r}"
         raise UsageError(f"{run_dir}/config.json was written by another version of {SCRIPT}: {moved}")
+    progress = os.path.join(run_dir, "progress.csv")  # cut back to the checkpoint's rows on resume: they must be there
+    if not os.path.isfile(progress) or os.path.getsize(progress) < saved["progress_bytes"]:
+        raise UsageError(f"{progress} is missing or shorter than its checkpoint: the rows it continues are lost")
     step, end = saved["global_step"], args.total_timesteps // steps_per_round(args) * steps_per_round(args)
     if step >= end:
         more = f"--total-timesteps {total} does not extend {run_dir}, which is at step {step} already"
@@ -1211,6 +1221,7 @@ def evaluate_saved(args: Args, given):
         own = "--eval-model uses its run's config.json (only --seed, --n-eval-episodes apply)"
         raise UsageError(f"{own}; drop {ignored[0]}")
     path, n = args.eval_model, args.n_eval_episodes
+    check_seed(args.seed)
     if not os.path.isfile(path):
         raise UsageError(f"no saved model at {path}")
     if not n > 0:

@@ -130,6 +130,7 @@ BAD_INPUTS = [
     (["--noise-eps", "0"], "--noise-eps must be positive"),
     (["--random-eps", "1.5"], "--random-eps must be in [0, 1]"),
     (["--eval-model", "missing/model.eqx"], "no saved model at missing/model.eqx"),
+    (["--eval-model", "m.eqx", "--seed", "-1"], "--seed must be in [0, 2^32), got -1"),  # gymnasium's traceback
     (["--gamma", "1", "--clip-target"], "--clip-target needs --gamma below 1"),
     (["--mix", "sum", "--kl-stop", "ppo"], "--kl-stop ppo needs --mix update: an Adam per term"),
     (["--thesis-settings", "--kl-stop", "ppo"], "--kl-stop ppo needs --mix update"),  # --thesis-settings: --mix sum

@@ -451,8 +451,9 @@ def test_resume_refuses_a_config_whose_defaults_have_moved_since(tmp_path):
         run = tmp_path / f"clip{clip}"
         run.mkdir()
         (run / "config.json").write_text(json.dumps(cfg | dict(norm_clip_positions=clip)))
-        saved = dict(script=H.SCRIPT, config=cfg | dict(norm_clip_positions=clip), global_step=0)
+        saved = dict(script=H.SCRIPT, config=cfg | dict(norm_clip_positions=clip), global_step=0, progress_bytes=0)
         (run / H.CHECKPOINT).write_bytes(pickle.dumps(saved))
+        (run / "progress.csv").write_text("")
         if ok:
             assert H.load_run(H.Args(resume=str(run)), ["--resume"])[0].norm_clip_positions == 10.0
         else:

@@ -101,6 +101,7 @@ BAD_INPUTS = [
     (["--buffer-size", "10"], "must hold one epoch"),
     (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
     (["--eval-model", "nope.eqx"], "no saved model at nope.eqx"),
+    (["--eval-model", "m.eqx", "--seed", "-1"], "--seed must be in [0, 2^32), got -1"),  # gymnasium's traceback
     (["--eval-model", "m.eqx", "--nu", "5", "--env-id", "HalfCheetah-v5"], "drop --nu"),
     (["--eval-model", "None"], "--eval-model needs a path"),
     (["--env-id", "Pendulum-v1"], "Pendulum-v1 is not a MuJoCo env"),

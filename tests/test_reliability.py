@@ -36,6 +36,21 @@ def rows(run_dir):
         ]
 
 
+def tensorboard_steps(run_dir, tag):
+    """The steps at which the run's TensorBoard event files hold `tag`, read as the records they are (length, CRC,
+    an Event, CRC); a record a killed process left half-written ends its file."""
+    from tensorboardX.proto.event_pb2 import Event
+
+    steps = set()
+    for path in glob.glob(os.path.join(run_dir, "events.out.tfevents.*")):
+        data, i = open(path, "rb").read(), 0
+        while i + 16 <= len(data) and i + 16 + (n := int.from_bytes(data[i : i + 8], "little")) <= len(data):
+            event = Event.FromString(data[i + 12 : i + 12 + n])
+            steps |= {event.step for v in event.summary.value if v.tag == tag}
+            i += 16 + n
+    return steps
+
+
 def only_run(cwd):
     (d,) = glob.glob(os.path.join(cwd, "runs", "*"))
     return d
@@ -101,7 +116,8 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues_the_curve_bit_for_bi
 @pytest.mark.parametrize("script", ["ppgi_her.py", "ppgi.py"])
 def test_sigkill_at_any_moment_leaves_a_checkpoint_that_resumes_to_the_same_curve(tmp_path, uninterrupted, script):
     """SIGKILL gives no chance to clean up: the periodic checkpoint (written beside, then renamed) survives
-    whole, and rows logged after it are redone identically."""
+    whole, and rows logged after it are redone identically. TensorBoard's scalars too: resumed, its writer purges the
+    steps after the checkpoint, so those up to it must have reached the disk before it (its own flush waits 120 s)."""
     expected = uninterrupted(script)
     cwd = tmp_path / "killed"
     cwd.mkdir()
@@ -114,6 +130,7 @@ def test_sigkill_at_any_moment_leaves_a_checkpoint_that_resumes_to_the_same_curv
     p = run_script(script, ["--resume", os.path.relpath(run_dir, cwd)], cwd)
     assert p.returncode == 0, p.stderr
     assert rows(run_dir) == expected
+    assert tensorboard_steps(run_dir, "charts/SPS") == {int(r["global_step"]) for r in expected}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -194,6 +211,33 @@ def test_a_diverging_critic_stops_the_run_with_one_line(run, tmp_path, script):
         last,
     ), p.stderr
     assert not os.path.exists(os.path.join(only_run(tmp_path), "checkpoint.ckpt"))
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_saved_models_evaluation_plays_no_training_episode(monkeypatch, script):
+    """--save-model's evaluation, and --eval-model's, at --seed S: training's envs are seeded S + i, so an env seeded
+    S would play training env 0's episodes (its starts and goals) again and call that the evaluation."""
+    m, seeds = importlib.import_module(script[:-3]), []
+
+    class Reset(Exception): ...
+
+    def recording(env_id, render=False):
+        def make():
+            def reset(seed=None, options=None):
+                seeds.append(seed)
+                raise Reset  # the first reset's seed is all this test needs
+
+            env = real(env_id, render)()
+            env.reset = reset
+            return env
+
+        return make
+
+    real = m.make_env
+    monkeypatch.setattr(m, "make_env", recording)
+    with pytest.raises(Reset):
+        m.evaluate_model("FetchReach-v4" if script == "ppgi_her.py" else "InvertedPendulum-v5", {}, None, 3, 1)
+    assert seeds and seeds[0] not in range(3, 3 + 64), seeds
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -357,6 +401,12 @@ RESUME_CASES = [
     ("a folder without config.json", "noconfig", "is missing or is not the config of a"),
     ("a run with no checkpoint yet", "nockpt", "nothing to resume (see --checkpoint-every)"),
     ("a truncated checkpoint", "truncated", "it is truncated or not a checkpoint"),
+    ("a run without its progress.csv", "nocsv", "progress.csv is missing or shorter than its checkpoint"),
+    (
+        "a progress.csv cut short of its checkpoint",
+        "shortcsv",
+        "progress.csv is missing or shorter than its checkpoint",
+    ),
     ("a checkpoint file of garbage", "garbage", "it is truncated or not a checkpoint"),
     ("another script's run folder", "otherscript", "is missing or is not the config of a"),
     ("another script's checkpoint in this run", "otherckpt", "was written by"),
@@ -385,6 +435,10 @@ def test_bad_resume_gets_one_line_and_loses_nothing(stopped, cli, tmp_path, scri
     elif case == "truncated":
         data = open(ckpt, "rb").read()
         open(ckpt, "wb").write(data[: len(data) // 2])
+    elif case == "nocsv":
+        os.remove(work / "progress.csv")
+    elif case == "shortcsv":  # as a power cut could leave it: os.truncate would pad it back with NUL bytes
+        os.truncate(work / "progress.csv", 10)
     elif case == "garbage":
         open(ckpt, "wb").write(os.urandom(5000))
     elif case == "otherscript":

@@ -97,7 +97,8 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # 0 / 0 / +9: --norm-clip-positions and norm_of, the one place a run's inputs get their clips (train, evaluate_model
 # and the benchmark tools): at 5 FetchPickAndPlace's goals above 30 cm were the ones missed at 1M steps.
 # 0 / 0 / +2: FetchPickAndPlace's own HER K and positions' clip (TASKS): at 5 its goals above 30 cm were missed.
-CEILINGS = {"ppgi.py": 707, "ppgi_cv.py": 740, "ppgi_her.py": 954}
+# +1 / +1 / +1: EVAL_SEED_OFFSET, evaluate_model's too (a saved model's evaluation replayed training env 0's episodes).
+CEILINGS = {"ppgi.py": 708, "ppgi_cv.py": 741, "ppgi_her.py": 955}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
