@@ -804,12 +804,8 @@ class Run(contextlib.ExitStack):
         self.args, self.saved, self.signum = args, saved, None
         name = f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"
         self.dir = run_dir or os.path.join("runs", name)
-        config = asdict(args) | dict(script=SCRIPT)  # resumed: the same, or with a larger --total-timesteps
-        try:
-            os.makedirs(self.dir, exist_ok=bool(saved))
-            write_atomic(os.path.join(self.dir, "config.json"), lambda f: json.dump(config, f, indent=2), "w")
-        except OSError as e:
-            raise UsageError(f"cannot create run folder {self.dir}: {e.strerror}") from None
+        if not saved:  # resumed: in begin(), once the checkpoint has been found to fit
+            self.write_config()
         self.path, self.per_round = os.path.join(self.dir, CHECKPOINT), steps_per_round(args)
         self.ckpt_step, self.columns = (saved["global_step"], saved["columns"]) if saved else (None, None)
         self.step = self.ckpt_step or 0
@@ -821,7 +817,8 @@ class Run(contextlib.ExitStack):
         restored = (put_arrays(s["arrays"], like), s["host"]) if s else None
         for sig in SIGNALS:  # first in, so restored last: a second signal while the logs close exits quietly
             self.callback(signal.signal, sig, signal.signal(sig, self.on_signal))
-        if s:
+        if s:  # the checkpoint fits: now config.json may take a larger --total-timesteps
+            self.write_config()
             os.truncate(csv_path, s["progress_bytes"])  # rows logged after the checkpoint are redone, identically
         if a.track:
             wandb, name = importlib.import_module("wandb"), os.path.basename(self.dir)  # checked in check_args
@@ -839,6 +836,15 @@ class Run(contextlib.ExitStack):
         self.bar = self.enter_context(tqdm(total=total_steps, initial=self.step, disable=not sys.stderr.isatty()))
         self.start = time.time() - (s["elapsed"] if s else 0.0)
         return restored
+
+    def write_config(self):
+        """config.json: every resolved argument; resumed, the same, or with a larger --total-timesteps."""
+        config = asdict(self.args) | dict(script=SCRIPT)
+        try:
+            os.makedirs(self.dir, exist_ok=bool(self.saved))
+            write_atomic(os.path.join(self.dir, "config.json"), lambda f: json.dump(config, f, indent=2), "w")
+        except OSError as e:
+            raise UsageError(f"cannot create run folder {self.dir}: {e.strerror}") from None
 
     def on_signal(self, signum, frame):
         """The first SIGINT/SIGTERM stops the run at the end of this round, after a checkpoint; a second at once."""

@@ -461,6 +461,22 @@ def test_bad_resume_gets_one_line_and_loses_nothing(stopped, cli, tmp_path, scri
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
+def test_a_checkpoint_that_does_not_fit_the_networks_is_refused_and_nothing_is_lost(stopped, tmp_path, script):
+    """A checkpoint written by a version with other networks or optimiser states, its config.json alike, is found
+    out only once train() has built them. Refused, the run folder stays as it was: config.json keeps its budget
+    although --total-timesteps asked for more."""
+    work = tmp_path / "runs" / os.path.basename(stopped[script])
+    shutil.copytree(stopped[script], work)
+    state = pickle.load(open(work / "checkpoint.ckpt", "rb"))
+    pickle.dump(state | dict(arrays=state["arrays"][:-1]), open(work / "checkpoint.ckpt", "wb"))
+    before = folder_digest(tmp_path / "runs")
+    p = run_script(script, ["--resume", str(work), "--total-timesteps", "100000"], tmp_path)
+    error = f"{script}: error: the checkpoint's arrays do not fit this run's networks and buffer"
+    assert p.returncode == 2 and p.stderr.strip().splitlines()[-1] == error, p.stderr
+    assert folder_digest(tmp_path / "runs") == before
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
 def test_an_unwritable_run_folder_is_one_line_and_nothing_is_lost(tmp_path, script):
     (tmp_path / "runs").write_text("a file where the runs folder should be")
     p = run_script(script, TINY[script], tmp_path)
