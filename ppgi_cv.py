@@ -837,8 +837,6 @@ class Run(contextlib.ExitStack):
         self.args, self.saved, self.signum = args, saved, None
         name = f"{args.env_id.split(':')[-1]}__{args.exp_name}__{args.seed}__{int(time.time())}"
         self.dir = run_dir or os.path.join("runs", name)
-        if not saved:  # resumed: in begin(), once the checkpoint has been found to fit
-            self.write_config()
         self.path, self.per_round = os.path.join(self.dir, CHECKPOINT), steps_per_round(args)
         self.ckpt_step, self.columns = (saved["global_step"], saved["columns"]) if saved else (None, None)
         self.step = self.ckpt_step or 0
@@ -848,10 +846,10 @@ class Run(contextlib.ExitStack):
         """Open the logs, bar and signals; resuming, cut progress.csv back and return (tree like `like`, host state)."""
         a, s, self.total, csv_path = self.args, self.saved, total_steps, os.path.join(self.dir, "progress.csv")
         restored = (put_arrays(s["arrays"], like), s["host"]) if s else None
+        self.write_config()  # now that train() has built all it holds, and a checkpoint (resumed) fits it
         for sig in SIGNALS:  # first in, so restored last: a second signal while the logs close exits quietly
             self.callback(signal.signal, sig, signal.signal(sig, self.on_signal))
-        if s:  # the checkpoint fits: now config.json may take a larger --total-timesteps
-            self.write_config()
+        if s:
             os.truncate(csv_path, s["progress_bytes"])  # rows logged after the checkpoint are redone, identically
         if a.track:
             wandb, name = importlib.import_module("wandb"), os.path.basename(self.dir)  # checked in check_args
@@ -1049,6 +1047,10 @@ def main():
             train(args, run)
     except (UsageError, Stopped) as e:
         failed = (f"error: {e}", 2) if isinstance(e, UsageError) else e.args
+    except (MemoryError, jax.errors.JaxRuntimeError) as e:  # numpy's, or XLA's RESOURCE_EXHAUSTED: sizes too large
+        if not isinstance(e, MemoryError) and "RESOURCE_EXHAUSTED" not in str(e):
+            raise
+        failed = (f"error: out of memory: {str(e).splitlines()[0]} (--buffer-size and the batch sizes set this)", 2)
     else:
         failed = None
     finally:  # past the run, a signal in the exit's clean-up (env workers, JAX) ends the process at once, quietly

@@ -477,6 +477,17 @@ def test_a_checkpoint_that_does_not_fit_the_networks_is_refused_and_nothing_is_l
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
+def test_a_buffer_too_large_for_memory_is_one_line_and_no_run_folder(tmp_path, script):
+    """The replay buffer is allocated in full at the start (numpy's on the host, JAX's on the device): one too large
+    for the machine is one line, exit code 2, and no run folder (config.json is written once the run has its memory)."""
+    p = run_script(script, [*TINY[script], "--buffer-size", str(10**11)], tmp_path)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    assert lines[0].startswith(f"{script}: error: out of memory: ") and "--buffer-size" in lines[0], p.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
 def test_an_unwritable_run_folder_is_one_line_and_nothing_is_lost(tmp_path, script):
     (tmp_path / "runs").write_text("a file where the runs folder should be")
     p = run_script(script, TINY[script], tmp_path)
