@@ -927,7 +927,7 @@ class Run(contextlib.ExitStack):
         every, last = self.args.checkpoint_every, step >= self.total
         if self.signum or (every and (last or (epoch_end and (epoch + 1) % every == 0))):
             tree, host, model = snapshot()
-            self.writer.flush()  # the rows up to here on disk first: resumed, TensorBoard purges what comes after
+            self.writer.flush()  # resumed, events past it are purged: those before go now (all its thread has had)
             os.fsync(self.csv.fileno())
             arrays = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))]
             state = dict(script=SCRIPT, config=asdict(self.args), global_step=step, elapsed=time.time() - self.start)
@@ -945,7 +945,8 @@ class Run(contextlib.ExitStack):
         """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
         a, n, path = self.args, self.args.n_eval_episodes, os.path.join(self.dir, "model.eqx")
         write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
-        result = dict(seed=a.seed, n_eval_episodes=n) | evaluate_model(a.env_id, asdict(a), model, a.seed, n)
+        at = dict(seed=a.seed, eval_seed=a.seed + EVAL_SEED_OFFSET, n_eval_episodes=n)  # the env's seed, so older
+        result = at | evaluate_model(a.env_id, asdict(a), model, a.seed, n)  # files (seeded seed) are not matched
         write_atomic(path[:-4] + ".json", lambda f: json.dump(result, f, indent=2), "w")
         print(f"model saved to {path}", file=sys.stderr)
 
@@ -978,7 +979,7 @@ def load_run(args: Args, given):
     try:
         with open(path, "rb") as f:
             saved = pickle.load(f)  # a pickle (the locomotion envs' MjData too): load only checkpoints you trust
-        script, theirs = saved["script"], saved["config"]
+        script, theirs, progress_bytes = saved["script"], saved["config"], saved["progress_bytes"]
     except Exception:
         raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
     if script != SCRIPT:
@@ -994,7 +995,7 @@ def load_run(args: Args, given):
         moved = f"its {k} {cfg[k]!r} now resolves to {getattr(args, k)!r}"
         raise UsageError(f"{run_dir}/config.json was written by another version of {SCRIPT}: {moved}")
     progress = os.path.join(run_dir, "progress.csv")  # cut back to the checkpoint's rows on resume: they must be there
-    if not os.path.isfile(progress) or os.path.getsize(progress) < saved["progress_bytes"]:
+    if not os.path.isfile(progress) or os.path.getsize(progress) < progress_bytes:
         raise UsageError(f"{progress} is missing or shorter than its checkpoint: the rows it continues are lost")
     step, end = saved["global_step"], args.total_timesteps // steps_per_round(args) * steps_per_round(args)
     if step >= end:
@@ -1021,7 +1022,7 @@ def evaluate_saved(args: Args, given):
     saved = {}  # the evaluation written at save time (model.json), if it used the same seed and episodes
     with contextlib.suppress(OSError, ValueError, KeyError, TypeError), open(path[:-4] + ".json") as f:
         record = json.load(f)
-        saved = record if (record["seed"], record["n_eval_episodes"]) == (args.seed, n) else {}
+        saved = record if (record["eval_seed"], record["n_eval_episodes"]) == (args.seed + EVAL_SEED_OFFSET, n) else {}
     env_id = resolve_env_id(cfg["env_id"])
     try:
         model = eqx.tree_deserialise_leaves(path, model_like(env_id, cfg))
@@ -1050,7 +1051,8 @@ def main():
     except (MemoryError, jax.errors.JaxRuntimeError) as e:  # numpy's, or XLA's RESOURCE_EXHAUSTED: sizes too large
         if not isinstance(e, MemoryError) and "RESOURCE_EXHAUSTED" not in str(e):
             raise
-        failed = (f"error: out of memory: {str(e).splitlines()[0]} (--buffer-size and the batch sizes set this)", 2)
+        why = (str(e) or type(e).__name__).splitlines()[0]
+        failed = (f"error: out of memory: {why} (--buffer-size and the batch sizes set this)", 2)
     else:
         failed = None
     finally:  # past the run, a signal in the exit's clean-up (env workers, JAX) ends the process at once, quietly
