@@ -894,11 +894,11 @@ class Run(contextlib.ExitStack):
         every, last = self.args.checkpoint_every, step >= self.total
         if self.signum or (every and (last or (epoch_end and (epoch + 1) % every == 0))):
             tree, host, model = snapshot()
-            self.writer.flush()  # resumed, events past it are purged: those before go now (all its thread has had)
-            os.fsync(self.csv.fileno())
             arrays = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))]
             state = dict(script=SCRIPT, config=asdict(self.args), global_step=step, elapsed=time.time() - self.start)
             state |= dict(progress_bytes=os.path.getsize(self.csv.name), columns=self.columns, host=host, arrays=arrays)
+            self.writer.flush()  # resumed, events past it are purged: those before go now (all its thread has had)
+            os.fsync(self.csv.fileno())
             write_atomic(self.path, lambda f: pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL))
             self.ckpt_step = step
             if self.args.keep_checkpoints:

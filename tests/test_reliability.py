@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from conftest import ROOT, TINY, run_script
 
@@ -116,10 +117,7 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues_the_curve_bit_for_bi
 @pytest.mark.parametrize("script", ["ppgi_her.py", "ppgi.py"])
 def test_sigkill_at_any_moment_leaves_a_checkpoint_that_resumes_to_the_same_curve(tmp_path, uninterrupted, script):
     """SIGKILL gives no chance to clean up: the periodic checkpoint (written beside, then renamed) survives
-    whole, and rows logged after it are redone identically. TensorBoard's scalars too: resumed, its writer purges the
-    steps after the checkpoint, so those up to it must reach the disk before it (tensorboardX's own flush waits 120 s).
-    Its writer thread may not yet have taken the newest row's events when the checkpoint flushes it: one row may be
-    missing, never more."""
+    whole, and rows logged after it are redone identically."""
     expected = uninterrupted(script)
     cwd = tmp_path / "killed"
     cwd.mkdir()
@@ -132,9 +130,20 @@ def test_sigkill_at_any_moment_leaves_a_checkpoint_that_resumes_to_the_same_curv
     p = run_script(script, ["--resume", os.path.relpath(run_dir, cwd)], cwd)
     assert p.returncode == 0, p.stderr
     assert rows(run_dir) == expected
-    steps = {int(r["global_step"]) for r in expected}
-    logged = tensorboard_steps(run_dir, "charts/SPS")
-    assert logged <= steps and len(steps - logged) <= 1, sorted(steps - logged)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_checkpoint_is_written_after_the_tensorboard_events_before_it(tmp_path, script):
+    """Resumed, the writer purges TensorBoard's steps past the checkpoint, so those up to it must be on disk by then:
+    tensorboardX flushes its file every 120 s, and a SIGKILL loses what its buffer holds for good."""
+    m = importlib.import_module(script[:-3])
+    with m.Run(m.Args(checkpoint_every=1), str(tmp_path / "run")) as run:
+        run.begin(100, None)
+        for step in 1, 2, 3:
+            run.log({"global_step": step, "charts/x": 0.5})
+        time.sleep(0.5)  # for tensorboardX's thread to take the events off its queue: a checkpoint flushes its file
+        run.end_round(3, 0, True, lambda: ((np.zeros(2),), {}, None))
+        assert tensorboard_steps(run.dir, "charts/x") == {1, 2, 3}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
