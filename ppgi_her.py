@@ -404,7 +404,7 @@ class Episodes(NamedTuple):
     obs: np.ndarray  # [E, T+1, obs_dim]
     ag: np.ndarray  # [E, T+1, goal_dim]: achieved goals
     goal: np.ndarray  # [E, goal_dim]: the desired goal, fixed within a Fetch episode
-    action: np.ndarray  # [E, T, act_dim]: the sample a ~ pi, stored in B (Alg. 1 line 8); the env gets clip(a)
+    action: np.ndarray  # [E, T, act_dim]: the behaviour's a (App. A.5's mixture), stored in B; the env gets clip(a)
     reward: np.ndarray  # [E, T]
     success: np.ndarray  # [E]: info["is_success"] at the final step
     success_any: np.ndarray  # [E]: success at any step (what the original code counted)
