@@ -1144,7 +1144,7 @@ class Run(contextlib.ExitStack):
             arrays = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array_like))]
             state = dict(script=SCRIPT, config=asdict(self.args), global_step=step, elapsed=time.time() - self.start)
             state |= dict(progress_bytes=os.path.getsize(self.csv.name), columns=self.columns, host=host, arrays=arrays)
-            self.writer.flush()  # resumed, events past it are purged: those before go now (all its thread has had)
+            self.writer.flush()  # resumed, TensorBoard purges the steps past this checkpoint: those before it go now
             os.fsync(self.csv.fileno())
             write_atomic(self.path, lambda f: pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL))
             self.ckpt_step = step
@@ -1159,8 +1159,9 @@ class Run(contextlib.ExitStack):
         """model.eqx, and in model.json the evaluation that --eval-model repeats to the bit in a fresh process."""
         a, n, path = self.args, self.args.n_eval_episodes, os.path.join(self.dir, "model.eqx")
         write_atomic(path, lambda f: eqx.tree_serialise_leaves(f, model))
-        at = dict(seed=a.seed, eval_seed=a.seed + EVAL_SEED_OFFSET, n_eval_episodes=n)  # the env's seed, so older
-        result = at | evaluate_model(a.env_id, asdict(a), model, a.seed, n)  # files (seeded seed) are not matched
+        # eval_seed, the env's: --eval-model then does not take an older file (its env seeded `seed`) for this one
+        at = dict(seed=a.seed, eval_seed=a.seed + EVAL_SEED_OFFSET, n_eval_episodes=n)
+        result = at | evaluate_model(a.env_id, asdict(a), model, a.seed, n)
         write_atomic(path[:-4] + ".json", lambda f: json.dump(result, f, indent=2), "w")
         print(f"model saved to {path}", file=sys.stderr)
 
