@@ -637,7 +637,7 @@ def train(args: Args, run):
     actor_opt = init(args.policy_lr, actor) if args.mix == "sum" else (init(args.policy_lr, actor),) * 2  # a term each
     opts = actor_opt, init(args.critic_lr, critic), init(args.vf_lr, value)
     L = Learner(actor, critic, critic, value, *opts, key)  # the target critic starts as Q_w
-    buf = buffer_init(args.buffer_size, obs_dim, act_dim)  # allocated in full: it never grows
+    buf = run.allocate(buffer_init, args.buffer_size, obs_dim, act_dim)  # allocated in full: it never grows
     mib = sum(x.nbytes for x in buf.data) / 2**20
     print(f"replay buffer: {mib:.1f} MiB for {args.buffer_size} transitions", file=sys.stderr)
     start, ep_ret, ep_len = 0, np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64)
@@ -781,6 +781,13 @@ def write_atomic(path, write, mode="wb"):
     os.replace(f"{path}.tmp", path)
 
 
+def free_memory():
+    """Linux's MemAvailable in bytes, what a process may take without swap or the OOM killer; None elsewhere."""
+    with contextlib.suppress(OSError, ValueError, StopIteration), open("/proc/meminfo") as f:
+        return 1024 * int(next(line for line in f if line.startswith("MemAvailable:")).split()[1])
+    return None
+
+
 def put_arrays(arrays, like):
     """A checkpoint's arrays in the structure of `like`; a replay buffer's, saved to its filled rows, padded with 0."""
     leaves, static = eqx.partition(like, eqx.is_array_like)
@@ -797,7 +804,7 @@ def put_arrays(arrays, like):
 
 
 class Run(contextlib.ExitStack):
-    """For train(): a run folder (config, logs, checkpoint, models/, videos/), progress bar, signals and NaN guard."""
+    """For train(): buffer memory, a run folder (config, logs, checkpoint, models/, videos/), bar, signals, NaN stop."""
 
     def __init__(self, args: Args, run_dir=None, saved=None):
         super().__init__()
@@ -808,6 +815,15 @@ class Run(contextlib.ExitStack):
         self.ckpt_step, self.columns = (saved["global_step"], saved["columns"]) if saved else (None, None)
         self.step = self.ckpt_step or 0
         self.at = lambda step: f"at step {step} ({ROUND} {step // self.per_round - 1})"
+
+    def allocate(self, init, *sizes):
+        """init(*sizes), a replay buffer held in full, once its size is known to fit the memory free."""
+        need = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(jax.eval_shape(lambda: init(*sizes))))
+        free = free_memory()
+        if free is not None and need > free:  # else it is killed later, without a word, as its pages are first written
+            size = f"the replay buffer needs {need / 2**20:,.0f} MiB, {free / 2**20:,.0f} MiB are free"
+            raise UsageError(f"out of memory: {size} (--buffer-size sets it)")
+        return init(*sizes)
 
     def begin(self, total_steps, like):
         """Open the logs, bar and signals; resuming, cut progress.csv back and return (tree like `like`, host state)."""

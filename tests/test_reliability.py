@@ -501,6 +501,28 @@ def test_a_buffer_too_large_for_memory_is_one_line_and_no_run_folder(tmp_path, s
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
+def test_a_buffer_larger_than_the_free_memory_is_refused_before_it_is_allocated(tmp_path, script):
+    """A buffer within the address space but past the memory free: numpy's zeros are backed lazily, so it would be
+    allocated and the run killed hours later, without a word, as the buffer fills. It is refused at the start: one
+    line giving its size, exit code 2, no run folder. The script runs in a fresh process, as from the command line,
+    with the free memory set to 1 MiB rather than the machine's."""
+    module = importlib.import_module(script[:-3])
+    if sys.platform.startswith("linux"):
+        assert module.free_memory() > 2**20  # MemAvailable is read: the check is on where it matters
+    argv = [script, *TINY[script], "--buffer-size", "100000"]
+    code = f"import sys; sys.argv = {argv!r}; import {script[:-3]} as m; m.free_memory = lambda: 2**20; m.main()"
+    env = os.environ | {"PYTHONPATH": ROOT}
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    want = (
+        rf"{script}: error: out of memory: the replay buffer needs [\d,]+ MiB, 1 MiB are free \(--buffer-size sets it\)"
+    )
+    assert re.fullmatch(want, lines[0]), p.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
 def test_an_unwritable_run_folder_is_one_line_and_nothing_is_lost(tmp_path, script):
     (tmp_path / "runs").write_text("a file where the runs folder should be")
     p = run_script(script, TINY[script], tmp_path)
