@@ -3,7 +3,7 @@
 Each epoch the Gaussian policy collects 4000 steps (D) into a replay buffer B, an off-policy critic Q_w is fitted
 on B DDPG-style, and the policy follows
 
-    (1 - nu) * PPO-clip(A_hat - A_w)  +  1 * mean_j Q_w(s_j, mu_theta(s_j))              (Eq. 35)
+    (1 - nu) * PPO-clip(A_hat - A_w)  +  1 * mean_j Q_w(s_j, mu_theta(s_j))     (Eq. 36 with Eq. 35's CV)
 
 with the control variate A_w(s, a) = Q_w(s, a) - E_e[Q_w(s, mu(s) + e sigma)] (Eq. 37): the critic's estimate
 of the advantage is taken out of the PPO signal and added back, analytically in the mean, by the Q term.
@@ -108,7 +108,7 @@ class Args:
     polyak: float = 0.999
     """target network w' <- rho w' + (1 - rho) w, after every critic step (DDPG-style; Alg. 2 line 11)"""
     mix: Literal["sum", "update"] = "sum"
-    # `update` (not in the thesis): the step (1 - nu) Adam(grad PPO) + b Adam(grad Q), nu each term's share of it
+    # `update` (not in the thesis): the step (1 - nu) Adam(grad PPO) + b Adam(grad Q), b = 1 (Alg. 2 line 16)
     """Eq. 36's two terms: `sum`, one loss and one Adam (the thesis); `update`, an Adam each, their steps mixed"""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy"""
@@ -499,7 +499,7 @@ def control_variate(critic, actor, obs, action, key, n_samples):
     return lax.stop_gradient(critic(obs, action) - q_bar(critic, actor, obs, key, n_samples))
 
 
-# ---------------------------------------------------------------- policy (Alg. 2 lines 20-21, Eq. 35)
+# ---------------------------------------------------------------- policy (Alg. 2 lines 20-21, Eq. 36 with Eq. 35's CV)
 class OnPolicyBatch(NamedTuple):
     """D flattened to [steps, ...]: obs, the unclipped sampled action, the learning signal."""
 
@@ -541,8 +541,8 @@ def q_term_states(buf: Buffer, key, args: Args):
 
 def mixed_update(opt, opt_state, params, g_ppo, g_q, nu, b):
     """--mix update: each term of Eq. 36 its own Adam, their steps mixed by its weights. Adam's normalisation of the
-    summed gradient would give the larger term the step, whatever nu says; so nu = 0 is PPO's step exactly, nu = 1
-    the Q term's. Returns the step and the two Adam states."""
+    summed gradient would give the larger term the step, whatever nu says; so each takes the step its weight gives it,
+    (1 - nu) PPO's and b = 1 the Q term's (Alg. 2 line 16). Returns the step and the two Adam states."""
     u_ppo, s_ppo = opt.update(g_ppo, opt_state[0], params)
     u_q, s_q = opt.update(g_q, opt_state[1], params)
     # a term of weight 0 keeps its Adam state: nu annealed down from 1 starts PPO's Adam afresh, not from moments
