@@ -312,6 +312,13 @@ print(all(np.array_equal(a, b) for a, b in zip(leaves, final)), any((a != b).any
     assert a.stdout == b.stdout and len(a.stdout) > 100
     assert a.stdout.split()[-2:] == ["True", "True"], a.stdout  # the final checkpoint's actor, moved from the start
 
+    # An older version's model.json (no eval_seed: its env was reset at --seed, training env 0's episodes) is not
+    # shown as this evaluation "at save time", though its seed and episodes match.
+    with open(os.path.join(run_dir, "model.json"), "w") as f:
+        json.dump({k: v for k, v in saved.items() if k != "eval_seed"}, f)
+    p = run(script, "--eval-model", model, "--n-eval-episodes", "3")
+    assert p.returncode == 0 and f" {key}=" in p.stdout and "(at save time" not in p.stdout, p.stdout + p.stderr
+
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_network_sizes_reach_the_run_and_the_saved_model(run, tmp_path, script):
