@@ -55,7 +55,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (envs, sampling and network initialisation)"""
     env_id: str = "FetchPush-v4"
-    """a gymnasium-robotics goal task: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide (-v2/-v3 run as -v4)"""
+    """a gymnasium-robotics goal task: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide (-v1 to -v3 run as -v4)"""
     total_timesteps: Annotated[int | None, unset("INT", "per task")] = None
     """total env steps, rounded down to whole cycles: 600k, Reach 20k, PickAndPlace 1.3M, Slide 2M (thesis: 4M; 2M)"""
     num_envs: Annotated[int | None, unset("INT", "per CPU count")] = None
