@@ -195,13 +195,13 @@ def test_advantages_bootstrap_with_final_observation_value():
 
 
 # ---------------------------------------------------------------- the interpolated policy loss (Eq. 36)
-def setup_loss(seed=0):
+def setup_loss(seed=0, spread=0.05):
     ka, kc, kc2, kx = jax.random.split(jax.random.PRNGKey(seed), 4)
     actor, critic, _ = H.build_models(OD, GD, AD, 0.4, ka)
     critic2 = H.Critic(OD + GD, AD, kc2)
     x = jax.random.normal(kx, (64, OD + GD))
     a = actor(x) + 0.3 * jax.random.normal(kc, (64, AD))
-    logp_old = actor.log_prob(x, a) + 0.05 * jax.random.normal(kx, (64,))  # a ratio away from 1
+    logp_old = actor.log_prob(x, a) + spread * jax.random.normal(kx, (64,))  # a ratio away from 1
     adv = jax.random.normal(kc2, (64,))
     xq = jax.random.normal(kc, (32, OD + GD))
     return actor, critic, critic2, x, a, logp_old, adv, xq
@@ -231,7 +231,7 @@ def test_policy_gradient_interpolates(nu):
 
 
 def test_nu_zero_is_ppo_and_ignores_the_critic():
-    actor, critic, critic2, x, a, lp, adv, xq = setup_loss(1)
+    actor, critic, critic2, x, a, lp, adv, xq = setup_loss(1, spread=0.3)  # ratios spread past the clip
     g1, g2 = grad_at(actor, critic, x, a, lp, adv, xq, 0.0), grad_at(actor, critic2, x, a, lp, adv, xq, 0.0)
     np.testing.assert_array_equal(np.asarray(flat(g1)), np.asarray(flat(g2)))
 
@@ -241,6 +241,9 @@ def test_nu_zero_is_ppo_and_ignores_the_critic():
         r = jnp.exp(logp - lp)
         return -jnp.mean(jnp.minimum(r * adv, jnp.clip(r, 0.8, 1.2) * adv))
 
+    r = np.exp(np.asarray(actor.log_prob(x, a) - lp))
+    clipped = (r > 1.2) & (adv > 0) | (r < 0.8) & (adv < 0)  # the samples whose gradient the clip removes
+    assert 0.1 < clipped.mean() < 0.9, clipped.mean()  # so a clip that never bites, or bites the wrong side, fails
     np.testing.assert_allclose(
         np.asarray(flat(g1)), np.asarray(flat(H.eqx.filter_grad(ppo_clip)(actor))), rtol=1e-4, atol=1e-7
     )

@@ -23,13 +23,14 @@ def flat(tree):
     return jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array))])
 
 
-def setup(module, seed=0, n=64):
-    ka, kx, kn, kq = jax.random.split(jax.random.PRNGKey(seed), 4)
+def setup(module, seed=0, n=64, spread=0.05):
+    ka, kx, kn, kq, kd = jax.random.split(jax.random.PRNGKey(seed), 5)
     actor, critic, _ = module.build_models(OD, AD, np.exp(-0.5), ka)
     x = jax.random.normal(kx, (n, OD))
     a = actor(x) + 0.6 * jax.random.normal(kn, (n, AD))
-    logp_old = actor.log_prob(x, a) + 0.05 * jax.random.normal(kq, (n,))  # ratios away from 1
-    return actor, critic, x, a, logp_old, jax.random.normal(kq, (n,)), jax.random.normal(kn, (32, OD))
+    logp_old = actor.log_prob(x, a) + spread * jax.random.normal(kq, (n,))  # ratios away from 1
+    adv = jax.random.normal(kd, (n,))  # its own key: drawn from logp_old's, each ratio would move against its sign
+    return actor, critic, x, a, logp_old, adv, jax.random.normal(kn, (32, OD))
 
 
 def grad(module, actor, critic, x, a, lp, signal, xq, nu, b):
@@ -48,7 +49,10 @@ def test_gradient_is_the_interpolation_of_ppo_and_q_gradients(module, nu):
 
 @pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
 def test_nu_zero_gradient_is_plain_ppo_clip(module):
-    actor, critic, x, a, lp, adv, xq = setup(module, 1)
+    actor, critic, x, a, lp, adv, xq = setup(module, 1, spread=0.3)  # ratios spread past the clip
+    r = np.exp(np.asarray(actor.log_prob(x, a) - lp))
+    clipped = (r > 1.2) & (adv > 0) | (r < 0.8) & (adv < 0)  # the samples whose gradient the clip removes
+    assert 0.1 < clipped.mean() < 0.9, clipped.mean()  # so a clip that never bites, or bites the wrong side, fails
 
     def ppo_clip(m):  # written independently of the scripts
         mu, ls = jax.vmap(m.mean)(x), m.log_std
