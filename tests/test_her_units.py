@@ -409,6 +409,34 @@ def test_q_target_max_is_logged_before_the_clip():
     assert float(stats["q_target_max"]) > 5 and float(stats["q_target_mean"]) <= 0
 
 
+def test_the_critic_phase_targets_the_target_critic_at_the_next_state_and_then_moves_it_by_polyak():
+    """Alg. 2 lines 10-11: y = r + gamma Q_w'(s', g, mu(s', g)), clipped to [-1/(1-gamma), 0], then w' <- rho w' +
+    (1 - rho) w once per phase. With the critic's learning rate at 0 its weights stay, so both have closed forms here.
+    Defects it fails on: Q_w for Q_w', s for s', rho and 1 - rho swapped."""
+    actor, critic, other, *_ = setup_loss(6)
+    target = H.eqx.tree_at(lambda c: c.net.layers[-1].bias, other, other.net.layers[-1].bias - 5.0)  # y inside the clip
+    rng = np.random.default_rng(2)
+    z = lambda *shape: rng.standard_normal((2, 16, *shape)).astype(np.float32)
+    batches = H.Transition(z(OD), z(GD), z(AD), -np.ones((2, 16), np.float32), z(OD))
+    norm = (H.RunningStats.init(OD).params(), H.RunningStats.init(GD).params())
+    args = H.replace(H.resolve_args(H.Args()), critic_lr=0.0)
+    opt_state = H.optax.adam(0.0).init(H.eqx.filter(critic, H.eqx.is_array))
+    new, new_target, _, stats = H.critic_phase(critic, target, opt_state, actor, norm, batches, args)
+    xn = H.net_input(norm, batches.next_obs, batches.goal)
+    y = [
+        np.clip(r + args.gamma * np.asarray(target(x, actor(x))), -1 / (1 - args.gamma), 0)
+        for r, x in zip(batches.reward, xn)
+    ]
+    assert -10 < np.mean(y) < -3  # inside the clip: the clip alone does not decide it
+    np.testing.assert_allclose(float(stats["q_target_mean"]), np.mean(y), rtol=1e-5)
+    rho, leaves = args.polyak, lambda m: jax.tree.leaves(H.eqx.filter(m, H.eqx.is_array))
+    assert 0.5 < rho < 1
+    for t, w, got in zip(leaves(target), leaves(critic), leaves(new_target)):
+        np.testing.assert_allclose(
+            np.asarray(got), rho * np.asarray(t) + (1 - rho) * np.asarray(w), rtol=1e-5, atol=1e-7
+        )
+
+
 def test_nu_annealing_at_the_defaults_ends_within_the_budget():
     """--nu-end alone anneals within the run: hold for 40% of its epochs, a step every 10% (Sec. 6.3.5's shape);
     with --thesis-settings the thesis' own 400 and 100 epochs. Defect it fails on: a fixed hold of 400 epochs,

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import optax
 import pytest
 
 import ppgi
@@ -221,6 +222,36 @@ def test_q_target_bootstraps_through_truncation_but_not_termination(module):
     np.testing.assert_allclose(
         np.asarray(y), [1.0, 2.0 + 0.9 * float(boot[1]), 3.0, 4.0 + 0.9 * float(boot[3])], rtol=1e-5
     )
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_the_critic_phase_targets_the_target_critic_at_the_next_state_moved_by_polyak_each_step(module):
+    """Alg. 2 lines 10-11 (DDPG): y = r + gamma (1 - terminated) Q_w'(s', mu(s')), then w' <- rho w' + (1 - rho) w
+    after every critic step. With the critic's learning rate at 0 its weights stay, and with every transition in B
+    the same, each step's target has a closed form: after k steps w' = rho^k w'_0 + (1 - rho^k) w.
+    Defects it fails on: Q_w for Q_w', s for s', rho and 1 - rho swapped, one Polyak update per phase."""
+    actor, critic, x, *_ = setup(module, 6, n=2)
+    target = module.Critic(OD, AD, jax.random.PRNGKey(11))
+    row = module.Transition(x[0], jnp.zeros(AD), jnp.float32(-1.0), x[1], jnp.float32(0.0))
+    buf = module.buffer_init(8, OD, AD)
+    buf = module.buffer_add(buf, jax.tree.map(lambda v: jnp.stack([v] * 8), row))
+    args = module.replace(module.Args(), critic_lr=0.0, polyak=0.8, critic_iters=3, batch_size=4)
+    opt_state = optax.adam(0.0).init(eqx.filter(critic, eqx.is_array))
+    _, new_target, _, stats = module.critic_phase(critic, target, opt_state, actor, buf, jax.random.PRNGKey(0), args)
+    leaves = lambda m: jax.tree.leaves(eqx.filter(m, eqx.is_array))
+    static = eqx.partition(target, eqx.is_array)[1]
+    at = lambda k: eqx.combine(
+        jax.tree.map(
+            lambda t, w: 0.8**k * t + (1 - 0.8**k) * w,
+            eqx.filter(target, eqx.is_array),
+            eqx.filter(critic, eqx.is_array),
+        ),
+        static,
+    )
+    y = [-1.0 + args.gamma * float(at(k)(x[1:2], actor(x[1:2]))[0]) for k in range(3)]
+    np.testing.assert_allclose(float(stats["q_target_mean"]), np.mean(y), rtol=1e-5)
+    for got, want in zip(leaves(new_target), leaves(at(3))):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-7)
 
 
 def gae_reference(r, v, nv, term, done, gamma, lam):
