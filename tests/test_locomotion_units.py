@@ -175,14 +175,14 @@ def test_eta_random_draws_from_the_whole_filled_buffer_only(module):
     assert set(np.asarray(module.sample_indices(jax.random.PRNGKey(1), full, 5000)).tolist()) == set(range(50))
 
 
-def policy_phase_on(module, iters, mix, target_kl):
-    """One policy phase (nu = 0.5, big steps) on random data; eta = recent, so every step draws the same M states
-    whatever the number of steps."""
+def policy_phase_on(module, iters, mix, target_kl, nu=0.5, lr=3e-2):
+    """One policy phase (nu = 0.5 unless given, big steps) on random data; eta = recent, so every step draws the
+    same M states whatever the number of steps. Returns (actor, steps taken, the KL of the actor returned)."""
     actor, critic, x, a, _, signal, _ = setup(module, 4)
-    args = module.Args(policy_lr=3e-2, pi_iters=iters, mix=mix, target_kl=target_kl, eta="recent", policy_batch_size=32)
+    args = module.Args(policy_lr=lr, pi_iters=iters, mix=mix, target_kl=target_kl, eta="recent", policy_batch_size=32)
     opt = module.optax.adam(args.policy_lr).init(eqx.filter(actor, eqx.is_array))
     data = module.OnPolicyBatch(x, a, signal)
-    nu = jnp.float32(0.5)
+    nu = jnp.float32(nu)
     new, _, stats = module.policy_phase(
         actor,
         opt if mix == "sum" else (opt, opt),
@@ -194,7 +194,7 @@ def policy_phase_on(module, iters, mix, target_kl):
         nu,
         args,
     )
-    return new, int(stats["pi_iters"])
+    return new, int(stats["pi_iters"]), float(stats["approx_kl"])
 
 
 @pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
@@ -203,11 +203,30 @@ def test_steps_after_the_kl_stop_move_nothing(module, mix):
     """A phase that the KL stop halted after n steps leaves the actor as a phase of n steps without a stop would:
     the step that crossed 1.5 x target_kl is undone and the later ones are skipped, not merely left unlogged.
     Defect it fails on: the crossing step's update kept (the jnp.where on `stopped` dropped)."""
-    halted, n = policy_phase_on(module, 80, mix, 0.01)
-    assert 0 < n < 80
-    plain, n_plain = policy_phase_on(module, n, mix, 1e9)
+    halted, n, _ = policy_phase_on(module, 80, mix, 0.01, lr=1e-4)
+    assert 1 < n < 80  # at 1e-4, 4 steps (sum) and 10 (update)
+    plain, n_plain, _ = policy_phase_on(module, n, mix, 1e9, lr=1e-4)
     assert n_plain == n
     np.testing.assert_allclose(np.asarray(flat(halted)), np.asarray(flat(plain)), rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_the_kl_stop_halts_at_the_first_step_past_1_5_times_target_kl(module):
+    """spinningup's rule: the phase takes n steps, where the KL of n steps without a stop is past 1.5 x target_kl
+    and that of n - 1 steps is not. Defect it fails on: the factor 1.5 dropped or changed."""
+    _, n, _ = policy_phase_on(module, 80, "update", 0.01, lr=1e-4)
+    kl = {k: policy_phase_on(module, k, "update", 1e9, lr=1e-4)[2] for k in (n - 1, n)}
+    assert 1 < n < 80 and kl[n - 1] <= 0.015 < kl[n], (n, kl)
+    assert kl[n - 1] > 0.01  # the steps between 1 and 1.5 x target_kl are taken
+
+
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_nu_one_takes_every_policy_step_however_far_the_kl(module):
+    """Alg. 2 line 21 has no KL stop, and at nu = 1 there is no PPO term for one to guard: all pi_iters steps are
+    taken though the Q term moves the policy far past 1.5 x target_kl. Defect it fails on: the stop's `nu < 1`
+    dropped."""
+    _, n, kl = policy_phase_on(module, 80, "sum", 0.01, nu=1.0, lr=1e-4)
+    assert n == 80 and kl > 0.015, (n, kl)
 
 
 # ---------------------------------------------------------------- terminal handling
