@@ -299,21 +299,31 @@ def test_gae_matches_reference(module):
         np.testing.assert_allclose(np.asarray(ret[:, i]), er, rtol=1e-5, atol=1e-5)
 
 
-def test_advantages_cut_the_epoch_as_a_truncation():
-    """The epoch's last step is not an episode end, yet GAE must bootstrap there with V(s'), not with 0."""
-    _, _, value = ppgi.build_models(OD, AD, np.exp(-0.5), jax.random.PRNGKey(0))
+@pytest.mark.parametrize("module", SCRIPTS, ids=lambda m: m.__name__)
+def test_advantages_cut_the_epoch_as_a_truncation(module):
+    """The epoch's last step is not an episode end, yet GAE must bootstrap there with V(s'), not with 0; and the
+    advantages are GAE(gamma, lambda)'s, standardised over D (Alg. 2 line 12). Defects it fails on: the epoch's end
+    as a terminal, lambda not passed on, the standardisation dropped."""
+    _, _, value = module.build_models(OD, AD, np.exp(-0.5), jax.random.PRNGKey(0))
     S, N = 6, 2
     rng = np.random.default_rng(1)
     f = lambda *s: rng.normal(size=(S, N, *s)).astype(np.float32)
     z = np.zeros((S, N), np.float32)
     term = z.copy()
     term[2, 0] = 1
-    d = ppgi.Rollout(f(OD), f(AD), f(), f(OD), term, term.copy())
-    _, ret = ppgi.advantages(value, d, 0.9, 0.95)
+    d = module.Rollout(f(OD), f(AD), f(), f(OD), term, term.copy())
+    adv, ret = module.advantages(value, d, 0.9, 0.95)
     ret = np.asarray(ret).reshape(S, N)
     last_v = np.asarray(value(jnp.asarray(d.next_obs[-1])))
     np.testing.assert_allclose(ret[-1], d.reward[-1] + 0.9 * last_v, rtol=1e-5)
     np.testing.assert_allclose(ret[2, 0], d.reward[2, 0], rtol=1e-6)  # the terminal step: no bootstrap
+    v, nv = (np.asarray(value(jnp.asarray(x.reshape(S * N, OD)))).reshape(S, N) for x in (d.obs, d.next_obs))
+    done = term.copy()
+    done[-1] = 1
+    raw = np.stack(
+        [gae_reference(d.reward[:, i], v[:, i], nv[:, i], term[:, i], done[:, i], 0.9, 0.95)[0] for i in range(N)], 1
+    )
+    np.testing.assert_allclose(np.asarray(adv).reshape(S, N), (raw - raw.mean()) / raw.std(), rtol=1e-4, atol=1e-5)
 
 
 def test_cv_orders_normalise_a_hat_or_the_difference():
