@@ -273,6 +273,18 @@ def test_the_critic_phase_targets_the_target_critic_at_the_next_state_moved_by_p
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.parametrize("module", [ppgi, ppgi_cv, ppgi_her], ids=lambda m: m.__name__)
+def test_the_nu_schedule_holds_then_steps_toward_nu_end_down_or_up(module):
+    """Sec. 6.3.5's annealing, in every script: hold nu, then a step of nu_step every nu_step_every epochs, never
+    past nu_end, whichever way it goes. Defects it fails on: min for max (or the reverse), an off-by-one epoch."""
+    kw = dict(nu_hold_epochs=10, nu_step=0.2, nu_step_every=5)
+    epochs = (0, 9, 10, 14, 15, 20, 25, 40)
+    down = [module.nu_at(e, module.Args(nu=1.0, nu_end=0.0, **kw)) for e in epochs]
+    up = [module.nu_at(e, module.Args(nu=0.2, nu_end=0.8, **kw)) for e in epochs]
+    np.testing.assert_allclose(down, [1.0, 1.0, 0.8, 0.8, 0.6, 0.4, 0.2, 0.0], atol=1e-12)
+    np.testing.assert_allclose(up, [0.2, 0.2, 0.4, 0.4, 0.6, 0.8, 0.8, 0.8], atol=1e-12)
+
+
 def gae_reference(r, v, nv, term, done, gamma, lam):
     adv, ret, a_next, g_next = [0.0] * len(r), [0.0] * len(r), 0.0, 0.0
     for t in reversed(range(len(r))):
