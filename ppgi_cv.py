@@ -483,6 +483,13 @@ def advantages(value, d, gamma, lam, normalise=True):
 
 
 # ---------------------------------------------------------------- learning signals (Alg. 2 lines 13-19, Eq. 37)
+def cv_learning_signal(adv, a_w, normalised_first):
+    """Alg. 2 lines 13-19: l = A_hat - A_w. By default, the thesis' MuJoCo code (ipg_ppo), what its figures measured:
+    A_hat normalised over D (by `advantages`), then A_w (reward units) subtracted, so Eq. 35's cancellation against the
+    Q term holds only up to A_hat's scale. The other order normalises the difference."""
+    return adv - a_w if normalised_first else normalised(adv - a_w)
+
+
 def q_bar(critic, actor, obs, key, n_samples):
     """Eq. 37: Qbar(s) = E_{e~N(0,I)}[Q_w(s, mu(s) + e sigma)], over n_samples antithetic pairs (e, -e): exact
     for the part of Q_w odd in e (a linear critic's); for the part even in e, a pair is worth one draw, not two."""
@@ -691,14 +698,11 @@ def train(args: Args, run):
         L = L._replace(critic=critic, critic_target=target, critic_opt=opt, key=key)
         clock.append(time.time())
 
-        # Alg. 2 line 12: GAE on D with V_u
+        # Alg. 2 line 12: GAE on D with V_u; lines 13-19: the learning signal l = A_hat - A_w, b = 1
         first = args.cv_order == "normalise-then-subtract"
         adv, ret = advantages(L.value, d, args.gamma, args.gae_lambda, normalise=first)
-        # Alg. 2 lines 13-19: l = A_hat - A_w, b = 1. The default is the thesis' MuJoCo code (ipg_ppo), what its
-        # figures measured: A_hat normalised over D, then A_w (reward units) subtracted, so Eq. 35's cancellation
-        # against the Q term holds only up to A_hat's scale. The other order normalises the difference.
         a_w = control_variate(L.critic, L.actor, flat(d.obs), flat(d.action), kc, args.cv_samples)
-        data = OnPolicyBatch(flat(d.obs), flat(d.action), adv - a_w if first else normalised(adv - a_w))
+        data = OnPolicyBatch(flat(d.obs), flat(d.action), cv_learning_signal(adv, a_w, first))
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
         b = jnp.float32(1.0)  # with the control variate the Q term's weight is 1 (Alg. 2 line 16)

@@ -358,6 +358,20 @@ def test_cv_orders_normalise_a_hat_or_the_difference():
     assert float(jnp.abs(other - (adv_norm - a_w)).max()) > 0.1  # the orders give different signals
 
 
+def test_the_cv_learning_signal_subtracts_the_critics_advantage():
+    """Alg. 2 lines 13-19 with the CV: l = A_hat - A_w, in both orders of normalising. Defect it fails on: A_w added,
+    or the orders swapped."""
+    rng = np.random.default_rng(3)
+    adv, a_w = (jnp.asarray(rng.normal(size=16).astype(np.float32)) for _ in range(2))
+    np.testing.assert_allclose(np.asarray(ppgi_cv.cv_learning_signal(adv, a_w, True)), np.asarray(adv - a_w), rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(ppgi_cv.cv_learning_signal(3 * adv, a_w, False)),
+        np.asarray(ppgi_cv.normalised(3 * adv - a_w)),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+
+
 def test_collect_never_stores_a_transition_across_a_reset():
     # in-process envs: this test process already runs JAX, which must not be forked
     envs = gym.vector.SyncVectorEnv(

@@ -98,7 +98,8 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # and the benchmark tools): at 5 FetchPickAndPlace's goals above 30 cm were the ones missed at 1M steps.
 # 0 / 0 / +2: FetchPickAndPlace's own HER K and positions' clip (TASKS): at 5 its goals above 30 cm were missed.
 # +1 / +1 / +1: EVAL_SEED_OFFSET, evaluate_model's too (a saved model's evaluation replayed training env 0's episodes).
-CEILINGS = {"ppgi.py": 708, "ppgi_cv.py": 741, "ppgi_her.py": 955}
+# 0 / +4 / 0: cv_learning_signal, Alg. 2 lines 13-19's l = A_hat - A_w as a function, so a test checks A_w's sign.
+CEILINGS = {"ppgi.py": 708, "ppgi_cv.py": 745, "ppgi_her.py": 955}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
