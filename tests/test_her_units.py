@@ -286,6 +286,22 @@ def run_policy_phase(seed, iters, lr, nu, mix="sum", **flags):
     return actor, critic, norm, q_obs, q_goal, x, a, new_actor, stats
 
 
+def test_the_kl_stop_halts_at_the_first_step_past_target_kl():
+    """The original HER code's rule (not spinningup's 1.5 x): the phase takes n steps, where the KL of n steps
+    without a stop is past target_kl and that of n - 1 steps is not. Defect it fails on: the factor 1.5 added."""
+    n = int(run_policy_phase(4, 40, 3e-4, 0.5, "update", target_kl=0.01)[-1]["pi_iters"])
+    kl = {k: float(run_policy_phase(4, k, 3e-4, 0.5, "update", target_kl=1e9)[-1]["approx_kl"]) for k in (n - 1, n)}
+    assert 1 < n < 40 and kl[n - 1] <= 0.01 < kl[n] < 0.015, (n, kl)  # below 1.5 x: a factor of 1.5 would step on
+
+
+def test_the_decoupled_weight_is_pi_theta_k_over_the_behaviour_truncated_at_1():
+    """--ppo-correction decoupled: each PPO sample weighted by min(1, pi_theta_k(a|s) / b(a|s)). Defect it fails on:
+    the ratio inverted, or not truncated."""
+    logp_old, logp_b = jnp.log(jnp.array([0.5, 2.0, 1.0])), jnp.zeros(3)  # pi_theta_k / b = 0.5, 2, 1
+    np.testing.assert_allclose(np.asarray(H.ppo_weight(logp_old, logp_b)), [0.5, 1.0, 1.0], rtol=1e-6)
+    assert H.ppo_weight(logp_old, None) == 1.0
+
+
 def test_policy_phase_climbs_q_through_the_mean_only():
     """nu = 1: the phase ascends Q_w and moves the mean network only. (Q_w is frozen in this phase by construction:
     policy_phase takes the critic and never returns one, so no test of it could fail; the gradient that must not
