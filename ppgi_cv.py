@@ -819,7 +819,8 @@ def write_atomic(path, write, mode="wb"):
 
 
 def free_memory():
-    """Linux's MemAvailable in bytes, what a process may take without swap or the OOM killer; None elsewhere."""
+    """Linux's MemAvailable in bytes, what a process may take without swap or the OOM killer (the host's: a
+    container's own limit is not read); None elsewhere."""
     with contextlib.suppress(OSError, ValueError, StopIteration), open("/proc/meminfo") as f:
         return 1024 * int(next(line for line in f if line.startswith("MemAvailable:")).split()[1])
     return None
@@ -853,14 +854,18 @@ class Run(contextlib.ExitStack):
         self.step = self.ckpt_step or 0
         self.at = lambda step: f"at step {step} ({ROUND} {step // self.per_round - 1})"
 
-    def allocate(self, init, *sizes):
-        """init(*sizes), a replay buffer held in full, once its size is known to fit the memory free."""
-        need = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(jax.eval_shape(lambda: init(*sizes))))
+    def allocate(self, init, size, *dims):
+        """init(size, *dims), a replay buffer held in full, once its host part (all of it on a CPU backend) is known
+        to fit the memory free: numpy's zeros are backed lazily, so one too large would be killed later, without a
+        word, as it fills. A buffer past a GPU's own memory is XLA's RESOURCE_EXHAUSTED, at once."""
+        on_host = lambda x: isinstance(x, np.ndarray) or jax.default_backend() == "cpu"
+        kinds, shapes = jax.tree.leaves(init(1, *dims)), jax.tree.leaves(jax.eval_shape(lambda: init(size, *dims)))
+        need = sum(s.size * s.dtype.itemsize for k, s in zip(kinds, shapes, strict=True) if on_host(k))
         free = free_memory()
-        if free is not None and need > free:  # else it is killed later, without a word, as its pages are first written
-            size = f"the replay buffer needs {need / 2**20:,.0f} MiB, {free / 2**20:,.0f} MiB are free"
-            raise UsageError(f"out of memory: {size} (--buffer-size sets it)")
-        return init(*sizes)
+        if free is not None and need > free:
+            text = f"the replay buffer needs {need / 2**20:,.0f} MiB, {free / 2**20:,.0f} MiB are free"
+            raise UsageError(f"out of memory: {text} (--buffer-size sets it)")
+        return init(size, *dims)
 
     def begin(self, total_steps, like):
         """Open the logs, bar and signals; resuming, cut progress.csv back and return (tree like `like`, host state)."""

@@ -191,17 +191,17 @@ def test_advantages_bootstrap_with_final_observation_value():
     obs = np.asarray(jax.random.normal(key, (2, T + 1, OD)))
     goal, rew = np.ones((2, GD), np.float32), -np.ones((2, T), np.float32)
     rew = rew * np.linspace(0.5, 1.5, 2 * T, dtype=np.float32).reshape(2, T)  # rewards that differ, so lambda shows
-    adv, ret = H.advantages(value, norm, obs, goal, rew, 0.9, 0.95)
+    adv, ret = H.advantages(value, norm, obs, goal, rew, 0.9, 0.8)  # lambda 0.8, no script's default
     v_final = value(H.net_input(norm, jnp.asarray(obs[:, T]), jnp.asarray(goal)))
     np.testing.assert_allclose(np.asarray(ret[-1]), rew[:, -1] + 0.9 * np.asarray(v_final), rtol=1e-5)
-    # and the advantages are GAE(0.9, 0.95)'s (Eq. 32's estimator), standardised over D (Alg. 2 line 12): written
+    # and the advantages are GAE(0.9, 0.8)'s (Eq. 32's estimator), standardised over D (Alg. 2 line 12): written
     # out here, the recursion A_t = delta_t + gamma lambda A_{t+1} with A_T = 0
     v = np.asarray(value(H.net_input(norm, jnp.asarray(obs.reshape(-1, OD)), jnp.repeat(goal, T + 1, 0)))).reshape(
         2, -1
     )
     raw, a_next = np.zeros((T, 2)), 0.0
     for t in reversed(range(T)):
-        a_next = rew[:, t] + 0.9 * v[:, t + 1] - v[:, t] + 0.9 * 0.95 * a_next
+        a_next = rew[:, t] + 0.9 * v[:, t + 1] - v[:, t] + 0.9 * 0.8 * a_next
         raw[t] = a_next
     np.testing.assert_allclose(np.asarray(adv), (raw - raw.mean()) / raw.std(), rtol=1e-4, atol=1e-5)
 

@@ -177,7 +177,8 @@ def test_eta_random_draws_from_the_whole_filled_buffer_only(module):
 
 def policy_phase_on(module, iters, mix, target_kl, nu=0.5, lr=3e-2):
     """One policy phase (nu = 0.5 unless given, big steps) on random data; eta = recent, so every step draws the
-    same M states whatever the number of steps. Returns (actor, steps taken, the KL of the actor returned)."""
+    same M states whatever the number of steps. b = nu, as in ppgi.py (ppgi_cv.py trains with b = 1: the KL stop
+    is the same rule either way). Returns (actor, steps taken, the KL of the actor returned)."""
     actor, critic, x, a, _, signal, _ = setup(module, 4)
     args = module.Args(policy_lr=lr, pi_iters=iters, mix=mix, target_kl=target_kl, eta="recent", policy_batch_size=32)
     opt = module.optax.adam(args.policy_lr).init(eqx.filter(actor, eqx.is_array))
@@ -324,7 +325,7 @@ def test_advantages_cut_the_epoch_as_a_truncation(module):
     term = z.copy()
     term[2, 0] = 1
     d = module.Rollout(f(OD), f(AD), f(), f(OD), term, term.copy())
-    adv, ret = module.advantages(value, d, 0.9, 0.95)
+    adv, ret = module.advantages(value, d, 0.9, 0.8)  # lambda 0.8, no script's default
     ret = np.asarray(ret).reshape(S, N)
     last_v = np.asarray(value(jnp.asarray(d.next_obs[-1])))
     np.testing.assert_allclose(ret[-1], d.reward[-1] + 0.9 * last_v, rtol=1e-5)
@@ -333,7 +334,7 @@ def test_advantages_cut_the_epoch_as_a_truncation(module):
     done = term.copy()
     done[-1] = 1
     raw = np.stack(
-        [gae_reference(d.reward[:, i], v[:, i], nv[:, i], term[:, i], done[:, i], 0.9, 0.95)[0] for i in range(N)], 1
+        [gae_reference(d.reward[:, i], v[:, i], nv[:, i], term[:, i], done[:, i], 0.9, 0.8)[0] for i in range(N)], 1
     )
     np.testing.assert_allclose(np.asarray(adv).reshape(S, N), (raw - raw.mean()) / raw.std(), rtol=1e-4, atol=1e-5)
 

@@ -509,10 +509,11 @@ def test_a_buffer_too_large_for_memory_is_one_line_and_no_run_folder(tmp_path, s
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_buffer_larger_than_the_free_memory_is_refused_before_it_is_allocated(tmp_path, script):
-    """A buffer within the address space but past the memory free: numpy's zeros are backed lazily, so it would be
-    allocated and the run killed hours later, without a word, as the buffer fills. It is refused at the start: one
-    line giving its size, exit code 2, no run folder. The script runs in a fresh process, as from the command line,
-    with the free memory set to 1 MiB rather than the machine's."""
+    """A buffer within the address space but past the memory free: numpy's zeros (ppgi_her.py's) are backed lazily,
+    so it would be allocated and the run killed hours later, without a word, as the buffer fills; XLA's (the others')
+    are written at once, and the kernel's OOM killer would end the run there, as silently. It is refused at the
+    start: one line giving its size, exit code 2, no run folder. The script runs in a fresh process, as from the
+    command line, with the free memory set to 1 MiB rather than the machine's."""
     module = importlib.import_module(script[:-3])
     if sys.platform.startswith("linux"):
         assert module.free_memory() > 2**20  # MemAvailable is read: the check is on where it matters
