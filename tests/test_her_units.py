@@ -440,7 +440,7 @@ def test_q_target_max_is_logged_before_the_clip():
 def test_the_critic_phase_targets_the_target_critic_at_the_next_state_and_then_moves_it_by_polyak():
     """Alg. 2 lines 10-11: y = r + gamma Q_w'(s', g, mu(s', g)), clipped to [-1/(1-gamma), 0], then w' <- rho w' +
     (1 - rho) w once per phase. With the critic's learning rate at 0 its weights stay, so both have closed forms here.
-    Defects it fails on: Q_w for Q_w', s for s', rho and 1 - rho swapped."""
+    Defects it fails on: Q_w for Q_w', s for s', rho and 1 - rho swapped, the clip's lower bound wrong."""
     actor, critic, other, *_ = setup_loss(6)
     target = H.eqx.tree_at(lambda c: c.net.layers[-1].bias, other, other.net.layers[-1].bias - 5.0)  # y inside the clip
     rng = np.random.default_rng(2)
@@ -463,6 +463,10 @@ def test_the_critic_phase_targets_the_target_critic_at_the_next_state_and_then_m
         np.testing.assert_allclose(
             np.asarray(got), rho * np.asarray(t) + (1 - rho) * np.asarray(w), rtol=1e-5, atol=1e-7
         )
+    # a target far below the returns' range: every y at the clip's lower end, -1/(1-gamma) (--clip-target)
+    low = H.eqx.tree_at(lambda c: c.net.layers[-1].bias, other, other.net.layers[-1].bias - 1e4)
+    *_, stats = H.critic_phase(critic, low, opt_state, actor, norm, batches, args)
+    np.testing.assert_allclose(float(stats["q_target_mean"]), -1 / (1 - args.gamma), rtol=1e-6)
 
 
 def test_nu_annealing_at_the_defaults_ends_within_the_budget():
