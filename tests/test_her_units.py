@@ -457,12 +457,10 @@ def test_the_critic_phase_targets_the_target_critic_at_the_next_state_and_then_m
     ]
     assert -10 < np.mean(y) < -3  # inside the clip: the clip alone does not decide it
     np.testing.assert_allclose(float(stats["q_target_mean"]), np.mean(y), rtol=1e-5)
-    rho, leaves = args.polyak, lambda m: jax.tree.leaves(H.eqx.filter(m, H.eqx.is_array))
+    rho = args.polyak
     assert 0.5 < rho < 1
-    for t, w, got in zip(leaves(target), leaves(critic), leaves(new_target)):
-        np.testing.assert_allclose(
-            np.asarray(got), rho * np.asarray(t) + (1 - rho) * np.asarray(w), rtol=1e-5, atol=1e-7
-        )
+    want = rho * flat(target) + (1 - rho) * flat(critic)
+    np.testing.assert_allclose(np.asarray(flat(new_target)), np.asarray(want), rtol=1e-5, atol=1e-7)
     # a target far below the returns' range: every y at the clip's lower end, -1/(1-gamma) (--clip-target)
     low = H.eqx.tree_at(lambda c: c.net.layers[-1].bias, other, other.net.layers[-1].bias - 1e4)
     *_, stats = H.critic_phase(critic, low, opt_state, actor, norm, batches, args)

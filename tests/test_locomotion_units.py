@@ -258,7 +258,6 @@ def test_the_critic_phase_targets_the_target_critic_at_the_next_state_moved_by_p
     args = module.replace(module.Args(), critic_lr=0.0, polyak=0.8, critic_iters=3, batch_size=4)
     opt_state = optax.adam(0.0).init(eqx.filter(critic, eqx.is_array))
     _, new_target, _, stats = module.critic_phase(critic, target, opt_state, actor, buf, jax.random.PRNGKey(0), args)
-    leaves = lambda m: jax.tree.leaves(eqx.filter(m, eqx.is_array))
     static = eqx.partition(target, eqx.is_array)[1]
     at = lambda k: eqx.combine(
         jax.tree.map(
@@ -270,8 +269,7 @@ def test_the_critic_phase_targets_the_target_critic_at_the_next_state_moved_by_p
     )
     y = [-1.0 + args.gamma * float(at(k)(x[1:2], actor(x[1:2]))[0]) for k in range(3)]
     np.testing.assert_allclose(float(stats["q_target_mean"]), np.mean(y), rtol=1e-5)
-    for got, want in zip(leaves(new_target), leaves(at(3))):
-        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(flat(new_target)), np.asarray(flat(at(3))), rtol=1e-5, atol=1e-7)
 
 
 @pytest.mark.parametrize("module", [ppgi, ppgi_cv, ppgi_her], ids=lambda m: m.__name__)
