@@ -1080,7 +1080,8 @@ class Run(contextlib.ExitStack):
     def begin(self, total_steps, like):
         """Open the logs, bar and signals; resuming, cut progress.csv back and return (tree like `like`, host state)."""
         a, s, self.total, csv_path = self.args, self.saved, total_steps, os.path.join(self.dir, "progress.csv")
-        restored = (put_arrays(s["arrays"], like), s["host"]) if s else None
+        # popped: kept in self.saved, the checkpoint's copy of the buffer would stay beside its own to the end
+        restored = (put_arrays(s.pop("arrays"), like), s["host"]) if s else None
         self.write_config()  # now that train() has built all it holds, and a checkpoint (resumed) fits it
         for sig in SIGNALS:  # first in, so restored last: a second signal while the logs close exits quietly
             self.callback(signal.signal, sig, signal.signal(sig, self.on_signal))

@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import time
+import weakref
 
 import numpy as np
 import pytest
@@ -144,6 +145,22 @@ def test_a_checkpoint_is_written_after_the_tensorboard_events_before_it(tmp_path
         time.sleep(0.5)  # for tensorboardX's thread to take the events off its queue: a checkpoint flushes its file
         run.end_round(3, 0, True, lambda: ((np.zeros(2),), {}, None))
         assert tensorboard_steps(run.dir, "charts/x") == {1, 2, 3}
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_resumed_run_frees_the_checkpoints_arrays_once_they_are_in_place(tmp_path, script):
+    """The checkpoint's copy of the buffer goes once put into the run's own: held, a resumed run would carry its
+    replay buffer twice to the end."""
+    m = importlib.import_module(script[:-3])
+    run_dir, loaded = tmp_path / "run", np.arange(6.0)
+    run_dir.mkdir()
+    (run_dir / "progress.csv").write_text("global_step\n1\n")
+    saved = dict(global_step=1, columns=["global_step"], progress_bytes=14, elapsed=0.0, host={}, arrays=[loaded])
+    gone = weakref.ref(loaded)
+    del loaded
+    with m.Run(m.Args(), str(run_dir), saved) as run:
+        (restored,), host = run.begin(100, (np.zeros(6),))
+        assert gone() is None and host == {} and restored.tolist() == list(range(6))
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
