@@ -818,12 +818,35 @@ def write_atomic(path, write, mode="wb"):
     os.replace(f"{path}.tmp", path)
 
 
-def free_memory():
-    """Linux's MemAvailable in bytes, what a process may take without swap or the OOM killer (the host's: a
-    container's own limit is not read); None elsewhere."""
-    with contextlib.suppress(OSError, ValueError, StopIteration), open("/proc/meminfo") as f:
-        return 1024 * int(next(line for line in f if line.startswith("MemAvailable:")).split()[1])
+def read_number(path, key=None):
+    """The number a file holds, or the one on its `key value` line; None if absent or not a number ("max")."""
+    with contextlib.suppress(OSError, ValueError, IndexError, StopIteration), open(path) as f:
+        return int(next(line.split()[1 if key else 0] for line in f if key is None or line.split()[0] == key))
     return None
+
+
+def free_memory(proc="/proc", cgroups="/sys/fs/cgroup"):
+    """The bytes a process may take without swap or the OOM killer: Linux's MemAvailable, or less where a memory
+    cgroup of this process (a container's, a Slurm job's) or one above it leaves less, each its limit less what is
+    charged to it but its inactive page cache (which the kernel reclaims first); None where nothing is read."""
+    kib, lines = read_number(f"{proc}/meminfo", "MemAvailable:"), []
+    free = [] if kib is None else [1024 * kib]
+    with contextlib.suppress(OSError), open(f"{proc}/self/cgroup") as f:
+        lines = [line.rstrip("\n").split(":", 2) for line in f]
+    for _, controllers, path in (line for line in lines if len(line) == 3):  # v2: "0::/path"; v1: "N:memory:/path"
+        v1 = "memory" in controllers.split(",")
+        if controllers and not v1:
+            continue
+        limit, used, cache = (
+            ("limit_in_bytes", "usage_in_bytes", "total_inactive_file") if v1 else ("max", "current", "inactive_file")
+        )
+        parts = [] if ".." in path.split("/") else [p for p in path.split("/") if p]  # "..": above the mount's root
+        for depth in range(len(parts) + 1):  # each limit up to the root holds
+            d = os.path.join(cgroups, *(["memory"] if v1 else []), *parts[:depth])
+            limit_b, used_b = read_number(f"{d}/memory.{limit}"), read_number(f"{d}/memory.{used}")
+            if limit_b is not None and used_b is not None:
+                free.append(limit_b - used_b + (read_number(f"{d}/memory.stat", cache) or 0))
+    return min(free, default=None)
 
 
 def put_arrays(arrays, like):

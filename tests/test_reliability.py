@@ -547,6 +547,51 @@ def test_a_buffer_larger_than_the_free_memory_is_refused_before_it_is_allocated(
     assert not (tmp_path / "runs").exists()
 
 
+GIB = 2**30
+CGROUP_CASES = [  # /proc/self/cgroup's lines, the files under the cgroup mount, and the bytes free
+    ("none", [], {}, 8 * GIB),
+    ("v2", ["0::/job/step"], {"job/memory.max": 4 * GIB, "job/memory.current": 3 * GIB}, 1 * GIB),
+    (
+        "v2 cache back",  # inactive page cache is reclaimed first: it counts as free
+        ["0::/job"],
+        {"job/memory.max": 4 * GIB, "job/memory.current": 3 * GIB, "job/memory.stat": f"anon 1\ninactive_file {GIB}"},
+        2 * GIB,
+    ),
+    ("v2 unlimited", ["0::/job"], {"job/memory.max": "max", "job/memory.current": 3 * GIB}, 8 * GIB),
+    (
+        "v2 above",  # a parent's limit binds its children
+        ["0::/a/b"],
+        {"a/memory.max": 2 * GIB, "a/memory.current": GIB, "a/b/memory.max": "max", "a/b/memory.current": GIB},
+        1 * GIB,
+    ),
+    ("v2 mount root", ["0::/../x"], {"memory.max": 5 * GIB, "memory.current": 0}, 5 * GIB),  # another cgroup namespace
+    (
+        "v1",  # a Slurm job's or an older Docker's
+        ["9:cpu,cpuacct:/job", "4:memory:/job"],
+        {"memory/job/memory.limit_in_bytes": 3 * GIB, "memory/job/memory.usage_in_bytes": GIB, "cpu/memory.max": 1},
+        2 * GIB,
+    ),
+    ("host larger", ["0::/"], {"memory.max": 64 * GIB, "memory.current": 0}, 8 * GIB),  # MemAvailable binds
+]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("case,lines,files,free", CGROUP_CASES, ids=[c[0] for c in CGROUP_CASES])
+def test_the_free_memory_is_the_hosts_or_less_where_a_cgroup_limit_leaves_less(
+    tmp_path, script, case, lines, files, free
+):
+    """A container's or a Slurm job's memory limit kills a buffer past it as silently as the host's memory would."""
+    module = importlib.import_module(script[:-3])
+    (tmp_path / "proc/self").mkdir(parents=True)
+    (tmp_path / "proc/meminfo").write_text(f"MemTotal: {32 * GIB // 1024} kB\nMemAvailable: {8 * GIB // 1024} kB\n")
+    (tmp_path / "proc/self/cgroup").write_text("".join(f"{line}\n" for line in lines))
+    for name, value in files.items():
+        (tmp_path / "cg" / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / "cg" / name).write_text(f"{value}\n")
+    assert module.free_memory(str(tmp_path / "proc"), str(tmp_path / "cg")) == free
+    assert module.free_memory(str(tmp_path / "none"), str(tmp_path / "none")) is None  # not Linux
+
+
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_an_unwritable_run_folder_is_one_line_and_nothing_is_lost(tmp_path, script):
     (tmp_path / "runs").write_text("a file where the runs folder should be")
