@@ -1035,43 +1035,59 @@ def read_number(path, key=None):
     return None
 
 
-def free_memory(proc="/proc", cgroups="/sys/fs/cgroup"):
+def free_memory(proc="/proc"):
     """The bytes a process may take without swap or the OOM killer: Linux's MemAvailable, or less where a memory
-    cgroup of this process (a container's, a Slurm job's) or one above it leaves less, each its limit less what is
-    charged to it but its inactive page cache (which the kernel reclaims first); None where nothing is read."""
-    kib, lines = read_number(f"{proc}/meminfo", "MemAvailable:"), []
+    cgroup holding this process (a container's, a Slurm job's), or one above it, leaves less: its limit less what is
+    charged to it, its page cache counted free (the kernel reclaims it first). None where nothing is read."""
+    kib, groups, mounts = read_number(f"{proc}/meminfo", "MemAvailable:"), {}, {}
     free = [] if kib is None else [1024 * kib]
-    with contextlib.suppress(OSError), open(f"{proc}/self/cgroup") as f:
-        lines = [line.rstrip("\n").split(":", 2) for line in f]
-    for _, controllers, path in (line for line in lines if len(line) == 3):  # v2: "0::/path"; v1: "N:memory:/path"
-        v1 = "memory" in controllers.split(",")
-        if controllers and not v1:
+    with contextlib.suppress(OSError, ValueError, IndexError), open(f"{proc}/self/cgroup") as f:
+        for _, controllers, path in (line.rstrip("\n").split(":", 2) for line in f):  # v2 "0::/a"; v1 "4:memory:/a"
+            groups |= {"v2": path} if not controllers else {"v1": path} if "memory" in controllers.split(",") else {}
+    with contextlib.suppress(OSError, ValueError, IndexError), open(f"{proc}/self/mountinfo") as f:
+        for fs in map(str.split, f):  # ID PARENT DEV ROOT POINT ... - TYPE SOURCE OPTIONS: ROOT is the cgroup at POINT
+            kind, options = fs[fs.index("-") + 1], fs[fs.index("-") + 3].split(",")
+            v = "v2" if kind == "cgroup2" else "v1" if kind == "cgroup" and "memory" in options else None
+            if v:
+                mounts.setdefault(v, (fs[3], fs[4]))
+    names = dict(v1=("limit_in_bytes", "usage_in_bytes", "total_"), v2=("max", "current", ""))
+    for v, path in groups.items():
+        (root, point), (limit, used, stat) = mounts.get(v, ("", "")), names[v]
+        rel = os.path.relpath(path, root) if root and ".." not in path.split("/") else ".."  # "..": another namespace's
+        if rel.split("/")[0] == "..":  # not under the mount (or no mount): its limits cannot be read
             continue
-        limit, used, cache = (
-            ("limit_in_bytes", "usage_in_bytes", "total_inactive_file") if v1 else ("max", "current", "inactive_file")
-        )
-        parts = [] if ".." in path.split("/") else [p for p in path.split("/") if p]  # "..": above the mount's root
-        for depth in range(len(parts) + 1):  # each limit up to the root holds
-            d = os.path.join(cgroups, *(["memory"] if v1 else []), *parts[:depth])
+        d = os.path.normpath(os.path.join(point, rel))
+        while True:  # this cgroup and each above it to the mount's root: every limit on the way binds
             limit_b, used_b = read_number(f"{d}/memory.{limit}"), read_number(f"{d}/memory.{used}")
+            cache = sum(read_number(f"{d}/memory.stat", f"{stat}{k}_file") or 0 for k in ("active", "inactive"))
             if limit_b is not None and used_b is not None:
-                free.append(limit_b - used_b + (read_number(f"{d}/memory.stat", cache) or 0))
+                free.append(max(0, limit_b - used_b + cache))
+            up = os.path.dirname(d)  # v1's use_hierarchy 0 (kernels before 5.x): a parent does not count its children
+            if d == point or (v == "v1" and read_number(f"{up}/memory.use_hierarchy") == 0):
+                break
+            d = up
     return min(free, default=None)
 
 
 def put_arrays(arrays, like):
-    """A checkpoint's arrays in the structure of `like`; a replay buffer's, saved to its filled rows, padded with 0."""
+    """A checkpoint's arrays in the structure of `like`; a replay buffer's, saved to its filled rows, padded with 0.
+    Each is popped from `arrays` as it is placed, so no more than one leaf is held twice on the way."""
     leaves, static = eqx.partition(like, eqx.is_array_like)
     flat, treedef = jax.tree.flatten(leaves)
-    full = [np.zeros(np.shape(x), np.asarray(x).dtype) for x in flat]
+    specs = [(np.shape(x), x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype) for x in flat]
     # the same dtype and trailing shape, and no more rows (tuples compare their first differing entry)
-    fits = lambda a, f: a.dtype == f.dtype and a.ndim == f.ndim and a.shape[1:] == f.shape[1:] and a.shape <= f.shape
-    if len(arrays) != len(flat) or not all(map(fits, arrays, full)):
+    fits = lambda a, s: a.dtype == s[1] and a.ndim == len(s[0]) and a.shape[1:] == s[0][1:] and a.shape <= s[0]
+    if len(arrays) != len(flat) or not all(map(fits, arrays, specs)):
         raise UsageError("the checkpoint's arrays do not fit this run's networks and buffer")
-    for a, f in zip(arrays, full, strict=True):
-        f[tuple(map(slice, a.shape))] = a
-    like_x = lambda f, x: jnp.asarray(f) if isinstance(x, jax.Array) else f if isinstance(x, np.ndarray) else f.item()
-    return eqx.combine(jax.tree.unflatten(treedef, list(map(like_x, full, flat))), static)
+
+    def place(a, x, shape, dtype):
+        if a.shape != shape:  # numpy's zeros: the rows past the saved ones are backed as they fill
+            a, saved = np.zeros(shape, dtype), a
+            a[: len(saved)] = saved
+        return jnp.asarray(a) if isinstance(x, jax.Array) else a if isinstance(x, np.ndarray) else a.item()
+
+    placed = [place(arrays.pop(0), x, *spec) for x, spec in zip(flat, specs, strict=True)]
+    return eqx.combine(jax.tree.unflatten(treedef, placed), static)
 
 
 class Run(contextlib.ExitStack):
@@ -1090,13 +1106,15 @@ class Run(contextlib.ExitStack):
     def allocate(self, init, size, *dims):
         """init(size, *dims), a replay buffer held in full, once its host part (all of it on a CPU backend) is known
         to fit the memory free: numpy's zeros are backed lazily, so one too large would be killed later, without a
-        word, as it fills. A buffer past a GPU's own memory is XLA's RESOURCE_EXHAUSTED, at once."""
+        word, as it fills. Resumed, its JAX arrays count twice: begin() puts the checkpoint's copy beside them before
+        they are dropped. A buffer past a GPU's own memory is XLA's RESOURCE_EXHAUSTED, at once."""
         on_host = lambda x: isinstance(x, np.ndarray) or jax.default_backend() == "cpu"
+        copies = lambda x: 2 if self.saved and isinstance(x, jax.Array) and on_host(x) else 1
         kinds, shapes = jax.tree.leaves(init(1, *dims)), jax.tree.leaves(jax.eval_shape(lambda: init(size, *dims)))
-        need = sum(s.size * s.dtype.itemsize for k, s in zip(kinds, shapes, strict=True) if on_host(k))
-        free = free_memory()
+        need = sum(s.size * s.dtype.itemsize * copies(k) for k, s in zip(kinds, shapes, strict=True) if on_host(k))
+        free, resumed = free_memory(), " (resumed: with the checkpoint's copy)" if max(map(copies, kinds)) > 1 else ""
         if free is not None and need > free:
-            text = f"the replay buffer needs {need / 2**20:,.0f} MiB, {free / 2**20:,.0f} MiB are free"
+            text = f"the replay buffer needs {need / 2**20:,.0f} MiB{resumed}, {free / 2**20:,.0f} MiB are free"
             raise UsageError(f"out of memory: {text} (--buffer-size sets it)")
         return init(size, *dims)
 

@@ -150,17 +150,21 @@ def test_a_checkpoint_is_written_after_the_tensorboard_events_before_it(tmp_path
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_resumed_run_frees_the_checkpoints_arrays_once_they_are_in_place(tmp_path, script):
     """The checkpoint's copy of the buffer goes once put into the run's own: held, a resumed run would carry its
-    replay buffer twice to the end."""
+    replay buffer twice to the end. A numpy buffer saved to its filled rows is padded into a new array, one saved in
+    full is taken as it is; a JAX one is put on the device (on a CPU, XLA may keep the numpy array as its own)."""
+    import jax.numpy as jnp
+
     m = importlib.import_module(script[:-3])
-    run_dir, loaded = tmp_path / "run", np.arange(6.0)
+    run_dir, loaded = tmp_path / "run", [np.arange(3.0), np.arange(6, dtype=np.float32), np.arange(6.0)]
     run_dir.mkdir()
     (run_dir / "progress.csv").write_text("global_step\n1\n")
-    saved = dict(global_step=1, columns=["global_step"], progress_bytes=14, elapsed=0.0, host={}, arrays=[loaded])
-    gone = weakref.ref(loaded)
+    saved = dict(global_step=1, columns=["global_step"], progress_bytes=14, elapsed=0.0, host={}, arrays=loaded)
+    partial, whole = weakref.ref(loaded[0]), weakref.ref(loaded[2])
     del loaded
     with m.Run(m.Args(), str(run_dir), saved) as run:
-        (restored,), host = run.begin(100, (np.zeros(6),))
-        assert gone() is None and host == {} and restored.tolist() == list(range(6))
+        (padded, on_device, same), host = run.begin(100, (np.zeros(6), jnp.zeros(6), np.zeros(6)))
+        assert partial() is None and whole() is same and host == {}
+        assert padded.tolist() == [0, 1, 2, 0, 0, 0] and on_device.tolist() == same.tolist() == list(range(6))
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -547,49 +551,126 @@ def test_a_buffer_larger_than_the_free_memory_is_refused_before_it_is_allocated(
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_resumed_buffer_of_jax_arrays_counts_twice_against_the_free_memory(tmp_path, script, monkeypatch):
+    """Resumed, the checkpoint's copy of a buffer of JAX arrays (ppgi.py's, XLA's memory written at once) is put
+    beside the one allocated before that is dropped; numpy's (ppgi_her.py's) takes no second backing."""
+    import jax.numpy as jnp
+
+    m = importlib.import_module(script[:-3])
+    mib = 2**20
+    monkeypatch.setattr(m, "free_memory", lambda: 6 * mib)
+    as_jax, as_numpy = (
+        (lambda n: (jnp.zeros((n, mib // 4), jnp.float32),)),
+        lambda n: (np.zeros((n, mib // 4), np.float32),),
+    )
+    fresh = m.Run(m.Args(), str(tmp_path / "fresh"))
+    resumed = m.Run(m.Args(), str(tmp_path / "resumed"), dict(global_step=1, columns=None))
+    assert fresh.allocate(as_jax, 4)[0].shape == (4, mib // 4)
+    assert resumed.allocate(as_numpy, 4)[0].shape == (4, mib // 4)
+    with pytest.raises(m.UsageError, match=r"^out of memory: the replay buffer needs 8 MiB \(resumed: with the che"):
+        resumed.allocate(as_jax, 4)
+
+
 GIB = 2**30
-CGROUP_CASES = [  # /proc/self/cgroup's lines, the files under the cgroup mount, and the bytes free
-    ("none", [], {}, 8 * GIB),
-    ("v2", ["0::/job/step"], {"job/memory.max": 4 * GIB, "job/memory.current": 3 * GIB}, 1 * GIB),
+V1, V2 = "36 32 0:33 {} {}/v1 rw - cgroup cgroup rw,memory", "42 32 0:39 {} {}/v2 rw - cgroup2 cgroup2 rw"
+STAT = lambda inactive, active=0, v="": f"anon 5\n{v}inactive_file {inactive}\n{v}active_file {active}"
+CGROUP_CASES = [  # /proc/self/cgroup, /proc/self/mountinfo (its mount roots), the files under the mounts, bytes free
+    ("none", [], [], {}, 8 * GIB),
     (
-        "v2 cache back",  # inactive page cache is reclaimed first: it counts as free
-        ["0::/job"],
-        {"job/memory.max": 4 * GIB, "job/memory.current": 3 * GIB, "job/memory.stat": f"anon 1\ninactive_file {GIB}"},
-        2 * GIB,
+        "v2",
+        ["0::/job/step"],
+        [V2.format("/", "{}")],
+        {"v2/job/memory.max": 4 * GIB, "v2/job/memory.current": 3 * GIB},
+        GIB,
     ),
-    ("v2 unlimited", ["0::/job"], {"job/memory.max": "max", "job/memory.current": 3 * GIB}, 8 * GIB),
+    (
+        "v2 page cache",  # reclaimed before the OOM killer: it counts as free
+        ["0::/job"],
+        [V2.format("/", "{}")],
+        {"v2/job/memory.max": 4 * GIB, "v2/job/memory.current": 3 * GIB, "v2/job/memory.stat": STAT(GIB, GIB // 2)},
+        GIB * 5 // 2,
+    ),
+    (
+        "v2 unlimited",
+        ["0::/job"],
+        [V2.format("/", "{}")],
+        {"v2/job/memory.max": "max", "v2/job/memory.current": 1},
+        8 * GIB,
+    ),
     (
         "v2 above",  # a parent's limit binds its children
         ["0::/a/b"],
-        {"a/memory.max": 2 * GIB, "a/memory.current": GIB, "a/b/memory.max": "max", "a/b/memory.current": GIB},
-        1 * GIB,
+        [V2.format("/", "{}")],
+        {
+            "v2/a/memory.max": 2 * GIB,
+            "v2/a/memory.current": GIB,
+            "v2/a/b/memory.max": "max",
+            "v2/a/b/memory.current": 1,
+        },
+        GIB,
     ),
-    ("v2 mount root", ["0::/../x"], {"memory.max": 5 * GIB, "memory.current": 0}, 5 * GIB),  # another cgroup namespace
     (
-        "v1",  # a Slurm job's or an older Docker's
-        ["9:cpu,cpuacct:/job", "4:memory:/job"],
-        {"memory/job/memory.limit_in_bytes": 3 * GIB, "memory/job/memory.usage_in_bytes": GIB, "cpu/memory.max": 1},
+        "v2 outside",  # in another cgroup namespace's tree: the mount's root is no cgroup of this process
+        ["0::/../x"],
+        [V2.format("/", "{}")],
+        {"v2/memory.max": GIB, "v2/memory.current": 0},
+        8 * GIB,
+    ),
+    (
+        "v1 docker",  # the container's own cgroup is mounted at the root: /proc/self/cgroup names it in full
+        ["4:memory:/docker/abc"],
+        [V1.format("/docker/abc", "{}")],
+        {
+            "v1/memory.limit_in_bytes": 3 * GIB,
+            "v1/memory.usage_in_bytes": GIB,
+            "v1/memory.stat": STAT(GIB, 0, "total_"),
+            "v1/docker/abc/memory.limit_in_bytes": 1,  # a cgroup of that name inside it holds another process
+            "v1/docker/abc/memory.usage_in_bytes": 0,
+        },
+        3 * GIB,
+    ),
+    (
+        "v1 use_hierarchy 0",  # older kernels: a parent without it neither counts nor limits its children
+        ["4:memory:/a/b"],
+        [V1.format("/", "{}")],
+        {"v1/a/memory.limit_in_bytes": GIB, "v1/a/memory.usage_in_bytes": GIB // 2, "v1/a/memory.use_hierarchy": 0}
+        | {"v1/a/b/memory.limit_in_bytes": 3 * GIB, "v1/a/b/memory.usage_in_bytes": GIB},
         2 * GIB,
     ),
-    ("host larger", ["0::/"], {"memory.max": 64 * GIB, "memory.current": 0}, 8 * GIB),  # MemAvailable binds
+    (
+        "hybrid",  # a v1 memory controller beside a v2 tree without one; another controller's path is not memory's
+        ["9:cpu,cpuacct:/cpu", "4:memory:/job", "0::/user.slice"],
+        [V1.format("/", "{}"), V2.format("/", "{}")],
+        {"v1/job/memory.limit_in_bytes": 6 * GIB, "v1/job/memory.usage_in_bytes": GIB}
+        | {
+            "v1/cpu/memory.limit_in_bytes": 1,
+            "v1/cpu/memory.usage_in_bytes": 0,
+            "v1/memory.limit_in_bytes": 2**63 - 4096,
+        },
+        5 * GIB,
+    ),
+    ("host's is less", ["0::/"], [V2.format("/", "{}")], {"v2/memory.max": 64 * GIB, "v2/memory.current": 0}, 8 * GIB),
 ]
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-@pytest.mark.parametrize("case,lines,files,free", CGROUP_CASES, ids=[c[0] for c in CGROUP_CASES])
+@pytest.mark.parametrize("case,cgroup,mounts,files,free", CGROUP_CASES, ids=[c[0] for c in CGROUP_CASES])
 def test_the_free_memory_is_the_hosts_or_less_where_a_cgroup_limit_leaves_less(
-    tmp_path, script, case, lines, files, free
+    tmp_path, script, case, cgroup, mounts, files, free
 ):
     """A container's or a Slurm job's memory limit kills a buffer past it as silently as the host's memory would."""
     module = importlib.import_module(script[:-3])
-    (tmp_path / "proc/self").mkdir(parents=True)
-    (tmp_path / "proc/meminfo").write_text(f"MemTotal: {32 * GIB // 1024} kB\nMemAvailable: {8 * GIB // 1024} kB\n")
-    (tmp_path / "proc/self/cgroup").write_text("".join(f"{line}\n" for line in lines))
+    proc, cg = tmp_path / "proc", tmp_path / "cg"
+    (proc / "self").mkdir(parents=True)
+    (proc / "meminfo").write_text(f"MemTotal: {32 * GIB // 1024} kB\nMemAvailable: {8 * GIB // 1024} kB\n")
+    (proc / "self/cgroup").write_text("".join(f"{line}\n" for line in cgroup))
+    (proc / "self/mountinfo").write_text("".join(f"{line.format(cg)}\n" for line in mounts))
     for name, value in files.items():
-        (tmp_path / "cg" / name).parent.mkdir(parents=True, exist_ok=True)
-        (tmp_path / "cg" / name).write_text(f"{value}\n")
-    assert module.free_memory(str(tmp_path / "proc"), str(tmp_path / "cg")) == free
-    assert module.free_memory(str(tmp_path / "none"), str(tmp_path / "none")) is None  # not Linux
+        (cg / name).parent.mkdir(parents=True, exist_ok=True)
+        (cg / name).write_text(f"{value}\n")
+    assert module.free_memory(str(proc)) == free
+    assert module.free_memory(str(tmp_path / "none")) is None  # not Linux
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
