@@ -135,8 +135,7 @@ class Args:
     """epochs between two evaluations (0: only at the end)"""
 
 
-# Bad input, and what the checks tell the user once the run starts
-NOTICES = []  # what check_args would tell (an env id that runs as another): printed once the run starts
+NOTICES = []  # resolve_env_id's notices (an env id that runs as another), printed once the run starts
 
 
 class UsageError(Exception): ...  # bad input: one line on stderr and exit code 2, with nothing written
@@ -432,8 +431,8 @@ def critic_phase(critic, critic_target, opt_state, actor, buf: Buffer, key, args
         params, target, opt_state = carry
         mb = jax.tree.map(lambda d: d[sample_indices(k, buf, args.batch_size)], buf.data)
         y = lax.stop_gradient(q_target(eqx.combine(target, static), actor, mb, args.gamma))
-        q_loss = lambda c: jnp.mean((c(mb.obs, mb.action) - y) ** 2)  # Eq. 27
-        loss, grads = eqx.filter_value_and_grad(q_loss)(eqx.combine(params, static))
+        td_loss = lambda c: jnp.mean((c(mb.obs, mb.action) - y) ** 2)  # Eq. 27
+        loss, grads = eqx.filter_value_and_grad(td_loss)(eqx.combine(params, static))
         updates, opt_state = opt.update(grads, opt_state, params)
         params = eqx.apply_updates(params, updates)
         target = jax.tree.map(lambda t, w: polyak * t + (1 - polyak) * w, target, params)  # Alg. 2 line 11
@@ -575,15 +574,14 @@ def grad_norms(actor, critic, data: OnPolicyBatch, buf: Buffer, key, nu, args: A
     xq = q_term_states(buf, jax.random.split(key, args.pi_iters)[0], args)
     g_ppo, _ = eqx.filter_grad(ppo_loss, has_aux=True)(actor, *ppo_args)
     g_q, _ = eqx.filter_grad(q_loss, has_aux=True)(actor, critic, xq)
-    return {
-        f"grad_norm_{k}": optax.tree.norm(eqx.filter(g.mean, eqx.is_array)) for k, g in [("ppo", g_ppo), ("q", g_q)]
-    }
+    mean_norm = lambda g: optax.tree.norm(eqx.filter(g.mean, eqx.is_array))  # the mean network's part
+    return dict(grad_norm_ppo=mean_norm(g_ppo), grad_norm_q=mean_norm(g_q))
 
 
 # ---------------------------------------------------------------- on-policy critic V_u (Alg. 2 line 22, Eq. 32)
 @eqx.filter_jit
 def value_phase(value, opt_state, obs, returns, args: Args):
-    """v_iters full-batch steps of MSE to the discounted returns-to-go."""
+    """v_iters full-batch steps of MSE to the discounted returns-to-go; the loss returned is the first step's."""
     params, static = eqx.partition(value, eqx.is_array)
     opt, loss_fn = optax.adam(args.vf_lr), eqx.filter_value_and_grad(lambda v: jnp.mean((v(obs) - returns) ** 2))
 
@@ -670,9 +668,8 @@ def train(args: Args, run):
         data = OnPolicyBatch(flat(d.obs), flat(d.action), adv)
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
-        pstats = grad_norms(L.actor, L.critic, data, buf, kp, nu_j, args)  # at theta_k
-        actor, opt, stats = policy_phase(L.actor, L.actor_opt, L.critic, data, buf, kp, nu_j, nu_j, args)
-        pstats |= stats
+        gnorms = grad_norms(L.actor, L.critic, data, buf, kp, nu_j, args)  # at theta_k
+        actor, opt, pstats = policy_phase(L.actor, L.actor_opt, L.critic, data, buf, kp, nu_j, nu_j, args)
         L = L._replace(actor=actor, actor_opt=opt)
         clock.append(time.time())
 
@@ -682,7 +679,7 @@ def train(args: Args, run):
         clock.append(time.time())
 
         # Bookkeeping: the NaN guard, an evaluation every eval_every epochs, the logs, a checkpoint when due
-        losses = {f"losses/{k}": float(v) for k, v in (qstats | dict(value_loss=v_loss) | pstats).items()}
+        losses = {f"losses/{k}": float(v) for k, v in (qstats | dict(value_loss=v_loss) | gnorms | pstats).items()}
         run.check_finite(global_step, {"observations": d.next_obs, "rewards": d.reward} | losses | L._asdict())
         is_eval = epoch == num_epochs - 1 or (args.eval_every and (epoch + 1) % args.eval_every == 0)
         frames = [] if is_eval and args.capture_video else None

@@ -158,7 +158,7 @@ class Args:
     learn_std: bool = False
     """train log sigma with the PPO term (the original HER code); off: Sec. 4.2's constant sigma"""
     ppo_correction: Literal["none", "decoupled"] = "none"
-    """`decoupled`: the PPO term and KL stop weighted by min(1, pi_theta_k / b), b D's sampler (Hilton et al. 2021)"""
+    """`decoupled`: PPO's term and sample KL weighted by min(1, pi_theta_k / b), b D's sampler (Hilton et al. 2021)"""
     normalise: bool = True
     """standardise the networks' inputs by running mean and std (App. A.4); --no-normalise is Fig. 15's ablation"""
     norm_clip: float = 5.0
@@ -175,8 +175,7 @@ class Args:
     """evaluation episodes with the deterministic mean action, every epoch and at the end (thesis: 10)"""
 
 
-# Bad input, and what the checks tell the user once the run starts
-NOTICES = []  # what check_args would tell (an env id that runs as another): printed once the run starts
+NOTICES = []  # resolve_env_id's notices (an env id that runs as another), printed once the run starts
 
 
 class UsageError(Exception): ...  # bad input: one line on stderr and exit code 2, with nothing written
@@ -186,10 +185,8 @@ class UsageError(Exception): ...  # bad input: one line on stderr and exit code 
 POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every
     cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
     critic_width critic_depth policy_width policy_depth noise_eps norm_clip norm_clip_positions""".split()
-NON_NEGATIVE, FRACTIONS = (
-    ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs"],
-    ["nu", "nu_end", "gamma", "gae_lambda", "polyak", "random_eps"],
-)
+NON_NEGATIVE = ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs"]
+FRACTIONS = ["nu", "nu_end", "gamma", "gae_lambda", "polyak", "random_eps"]
 ROUND = "cycle"
 steps_per_round = lambda args: args.episodes_per_cycle * gym.spec(args.env_id).max_episode_steps
 # The defaults above are not the thesis': measured on FetchPush at nu = 0.8 on one 2-core machine (first eval >= 0.9
@@ -388,7 +385,8 @@ def norm_of(config, obs_stats, goal_stats):
     """The networks' `norm`: the stats' float32 mean, std and a clip per input: --norm-clip-positions on the positions
     (obs[:9]: the gripper's, the object's, their difference; obs[:3] on FetchReach; the goal), --norm-clip elsewhere."""
     clip = config.get("norm_clip", 5.0)  # a run from before the flags: App. A.4's 5 on every input
-    pos, n = config.get("norm_clip_positions") or clip, 3 if config["env_id"].startswith("FetchReach") else 9
+    pos = config.get("norm_clip_positions") or clip  # None (the default off PickAndPlace): --norm-clip
+    n = 3 if config["env_id"].startswith("FetchReach") else 9  # obs[:n]: the positions
     return obs_stats.params(np.where(np.arange(len(obs_stats.mean)) < n, pos, clip)), goal_stats.params(pos)
 
 
@@ -587,14 +585,14 @@ def her_sample(buf: EpisodeBuffer, ep, t, rng, future_p, compute_reward=None) ->
     future = t + 1 + (rng.random(len(ep)) * (T - t)).astype(np.int64)  # ag index t'+1, t' >= t
     # rows of the arrays flattened over (episode, step): np.take there is ~7x faster than 2-D fancy indexing
     row = lambda x, i: np.take(x.reshape(-1, *x.shape[2:]), i, axis=0)
-    s, a = ep * (T + 1) + t, ep * T + t  # the flat index into the T+1-step arrays (obs, ag) and the T-step ones
-    goal = np.where(relabel[:, None], row(buf.ag, ep * (T + 1) + future), row(buf.g, a))
+    si, ai = ep * (T + 1) + t, ep * T + t  # flat (episode, step) rows of the T+1-step arrays (obs, ag), the T-step ones
+    goal = np.where(relabel[:, None], row(buf.ag, ep * (T + 1) + future), row(buf.g, ai))
     if compute_reward is None:
-        return Transition(row(buf.obs, s), goal, None, None, None)
-    reward = row(buf.rewards, a)
+        return Transition(row(buf.obs, si), goal, None, None, None)
+    reward = row(buf.rewards, ai)
     if relabel.any():
-        reward[relabel] = compute_reward(row(buf.ag, s[relabel] + 1), goal[relabel], None)
-    return Transition(row(buf.obs, s), goal, row(buf.actions, a), reward.astype(np.float32), row(buf.obs, s + 1))
+        reward[relabel] = compute_reward(row(buf.ag, si[relabel] + 1), goal[relabel], None)
+    return Transition(row(buf.obs, si), goal, row(buf.actions, ai), reward.astype(np.float32), row(buf.obs, si + 1))
 
 
 def sample_batches(buf, rng, n_batches, batch_size, future_p, compute_reward=None, recent=False) -> Transition:
@@ -622,9 +620,9 @@ def critic_phase(critic, critic_target, opt_state, actor, norm, batches: Transit
         y_max = y.max()  # logged before the clip: a runaway of Q_w' shows here first
         if args.clip_target:  # a static flag: returns lie in [-1/(1-gamma), 0] for rewards in {-1, 0}
             y = jnp.clip(y, -1.0 / (1.0 - gamma), 0.0)
-        # A critic fitted on the sampled action a ~ pi sees actions around mu, where Eq. 36 queries it.
-        q_loss = lambda c: jnp.mean((c(x, mb.action) - lax.stop_gradient(y)) ** 2)  # Eq. 27
-        loss, grads = eqx.filter_value_and_grad(q_loss)(eqx.combine(params, static))
+        # Fitted on D's behaviour actions (spread about mu, App. A.5), Q_w covers mu, where Eq. 36 queries it.
+        td_loss = lambda c: jnp.mean((c(x, mb.action) - lax.stop_gradient(y)) ** 2)  # Eq. 27
+        loss, grads = eqx.filter_value_and_grad(td_loss)(eqx.combine(params, static))
         updates, opt_state = opt.update(grads, opt_state, params)
         return (eqx.apply_updates(params, updates), opt_state), (loss, y.mean(), y_max)
 
@@ -709,7 +707,7 @@ def q_loss(actor, critic, xq, action_l2=0.0):
 
 
 def policy_loss(actor, critic, x, a, logp_old, learning_signal, xq, nu, b, clip_coef, action_l2=0.0, weight=1.0):
-    """Eq. 36 as one loss (--mix sum): -(1 - nu) * PPO-clip(l) - b * mean_j Q_w(s_j, mu_theta(s_j))."""
+    """Eq. 36 as one loss (--mix sum): (1 - nu) * ppo_loss + b * q_loss, q_loss with its action_l2 penalty."""
     ppo, aux = ppo_loss(actor, x, a, logp_old, learning_signal, nu, clip_coef, weight)
     q, q_aux = q_loss(actor, critic, xq, action_l2)
     return (1 - nu) * ppo + b * q, aux | q_aux
@@ -742,22 +740,19 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
     opt, weight = optax.adam(args.policy_lr), ppo_weight(logp_old, data.behaviour_logp)
     ppo_args = (x, data.action, logp_old, data.learning_signal, nu, args.clip_coef, weight)
 
-    def grad(loss_fn):  # (loss, aux) and the gradient on the actor
-        def value_and_grad(*loss_args):
-            out, grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(*loss_args)
-            # Sec. 4.2's sigma is a constant: with --no-learn-std no gradient reaches it, so no Adam step moves it
-            return out, grads if args.learn_std else eqx.tree_at(lambda t: t.log_std, grads, replace_fn=jnp.zeros_like)
-
-        return value_and_grad
+    def grad(loss_fn, actor, *loss_args):  # loss_fn(actor, *loss_args): its (loss, aux) and gradient on the actor
+        out, grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(actor, *loss_args)
+        # Sec. 4.2's sigma is a constant: with --no-learn-std no gradient reaches it, so no Adam step moves it
+        return out, grads if args.learn_std else eqx.tree_at(lambda t: t.log_std, grads, replace_fn=jnp.zeros_like)
 
     def summed(actor, xq, params, opt_state):  # --mix sum, Eq. 36 as written: one loss, one Adam
-        sum_args = (*ppo_args[:4], xq, nu, b, args.clip_coef, args.action_l2, weight)
-        (loss, aux), grads = grad(policy_loss)(actor, critic, *sum_args)
+        sum_args = (x, data.action, logp_old, data.learning_signal, xq, nu, b, args.clip_coef, args.action_l2, weight)
+        (loss, aux), grads = grad(policy_loss, actor, critic, *sum_args)
         return loss, aux, opt.update(grads, opt_state, params), None  # --kl-stop both only (resolve_args)
 
     def mixed(actor, xq, params, opt_state):  # --mix update
-        (ppo, aux), g_ppo = grad(ppo_loss)(actor, *ppo_args)
-        (q, q_aux), g_q = grad(q_loss)(actor, critic, xq, args.action_l2)
+        (ppo, aux), g_ppo = grad(ppo_loss, actor, *ppo_args)
+        (q, q_aux), g_q = grad(q_loss, actor, critic, xq, args.action_l2)
         updates, new_state, q_only = mixed_update(opt, opt_state, params, g_ppo, g_q, nu, b)
         return (1 - nu) * ppo + b * q, aux | q_aux, (updates, new_state), q_only
 
@@ -770,7 +765,7 @@ def policy_phase(actor, opt_state, critic, norm, data: OnPolicyBatch, q_obs, q_g
         stopped = stopped | ((kl_of(actor, aux) > args.target_kl) & (nu < 1))
         new = (eqx.apply_updates(params, updates), new_state)
         halted = (params, opt_state) if args.kl_stop == "both" else (eqx.apply_updates(params, q_only[0]), q_only[1])
-        params, opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new), halted, new)
+        params, opt_state = jax.tree.map(lambda h, n: jnp.where(stopped, h, n), halted, new)
         return (params, opt_state, stopped), (loss, aux, ~stopped)
 
     def step_or_skip(carry, qs):  # once the KL stop has halted both terms, a step moves nothing: skip its compute
@@ -796,15 +791,14 @@ def grad_norms(actor, critic, norm, data: OnPolicyBatch, q_obs, q_goal, nu, args
     ppo_args = (x, data.action, logp, data.learning_signal, nu, args.clip_coef, ppo_weight(logp, data.behaviour_logp))
     g_ppo, _ = eqx.filter_grad(ppo_loss, has_aux=True)(actor, *ppo_args)
     g_q, _ = eqx.filter_grad(q_loss, has_aux=True)(actor, critic, net_input(norm, q_obs, q_goal), args.action_l2)
-    return {
-        f"grad_norm_{k}": optax.tree.norm(eqx.filter(g.mean, eqx.is_array)) for k, g in [("ppo", g_ppo), ("q", g_q)]
-    }
+    mean_norm = lambda g: optax.tree.norm(eqx.filter(g.mean, eqx.is_array))  # the mean network's part
+    return dict(grad_norm_ppo=mean_norm(g_ppo), grad_norm_q=mean_norm(g_q))
 
 
 # ---------------------------------------------------------------- on-policy critic V_u (Alg. 2 line 22, Eq. 32)
 @eqx.filter_jit
 def value_phase(value, opt_state, norm, obs, goal, returns, args: Args):
-    """v_iters full-batch steps of MSE to the discounted returns-to-go."""
+    """v_iters full-batch steps of MSE to the discounted returns-to-go; the loss returned is the first step's."""
     x, (params, static) = net_input(norm, obs, goal), eqx.partition(value, eqx.is_array)
     opt, loss_fn = optax.adam(args.vf_lr), eqx.filter_value_and_grad(lambda v: jnp.mean((v(x) - returns) ** 2))
 
@@ -880,7 +874,7 @@ def train(args: Args, run):
     for cycle in range(start, num_cycles):
         epoch, global_step, clock = cycle // args.cycles_per_epoch, (cycle + 1) * E * T, [time.time()]
         nu = nu_at(epoch, args)
-        # Alg. 2 line 8: D, E episodes of the stochastic policy pi_theta_k
+        # Alg. 2 line 8: D, E episodes of the behaviour policy: pi_theta_k, or App. A.5's mixture about its mean
         space, norm = envs.single_action_space, norm_of(vars(args), L.obs_stats, L.goal_stats)
         ep = run_episodes(envs, make_policy(L.actor, norm, rng, space, explore), E, T)
         actor_k, norm_k = L.actor, norm
@@ -911,9 +905,8 @@ def train(args: Args, run):
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states (and goals only) from B drawn by eta
         q = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, recent=args.eta == "recent")
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
-        pstats = grad_norms(L.actor, L.critic, norm, data, q.obs[0], q.goal[0], nu_j, args)  # at theta_k
-        actor, opt, stats = policy_phase(L.actor, L.actor_opt, L.critic, norm, data, q.obs, q.goal, nu_j, nu_j, args)
-        pstats |= stats
+        gnorms = grad_norms(L.actor, L.critic, norm, data, q.obs[0], q.goal[0], nu_j, args)  # at theta_k
+        actor, opt, pstats = policy_phase(L.actor, L.actor_opt, L.critic, norm, data, q.obs, q.goal, nu_j, nu_j, args)
         L = L._replace(actor=actor, actor_opt=opt)
         clock.append(time.time())
 
@@ -923,7 +916,7 @@ def train(args: Args, run):
         clock.append(time.time())
 
         # Bookkeeping: the NaN guard, an evaluation every epoch, the logs, a checkpoint when due
-        losses = {f"losses/{k}": float(v) for k, v in (qstats | dict(value_loss=v_loss) | pstats).items()}
+        losses = {f"losses/{k}": float(v) for k, v in (qstats | dict(value_loss=v_loss) | gnorms | pstats).items()}
         run.check_finite(global_step, {"observations": ep.obs, "achieved goals": ep.ag} | losses | L._asdict())
         epoch_end = (cycle + 1) % args.cycles_per_epoch == 0
         is_eval = epoch_end or cycle == num_cycles - 1

@@ -99,7 +99,9 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # 0 / 0 / +2: FetchPickAndPlace's own HER K and positions' clip (TASKS): at 5 its goals above 30 cm were missed.
 # +1 / +1 / +1: EVAL_SEED_OFFSET, evaluate_model's too (a saved model's evaluation replayed training env 0's episodes).
 # 0 / +4 / 0: cv_learning_signal, Alg. 2 lines 13-19's l = A_hat - A_w as a function, so a test checks A_w's sign.
-CEILINGS = {"ppgi.py": 708, "ppgi_cv.py": 745, "ppgi_her.py": 955}
+# -3 / -3 / -7: a read for readability (one NOTICES comment, grad_norms' dict, pstats split; in ppgi_her.py also
+# grad's closure and NON_NEGATIVE / FRACTIONS on a line each); tiny runs' CSVs and saved models are unchanged.
+CEILINGS = {"ppgi.py": 705, "ppgi_cv.py": 742, "ppgi_her.py": 948}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
