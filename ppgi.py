@@ -99,13 +99,13 @@ class Args:
     batch_size: int = 256
     """off-policy batch N of each critic step: 4 workers x 64, the single-learner equivalent of those runs"""
     policy_batch_size: int = 4000
-    """M: states drawn from B for the policy's Q term, afresh each policy step (Fig. 6 caption)"""
+    """M: Q-term states from B, drawn afresh each policy step (Fig. 6 caption); --eta recent: the newest M, always"""
     critic_lr: float = 1e-3
     """Adam learning rate of the off-policy critic Q_w"""
     polyak: float = 0.999
     """target network w' <- rho w' + (1 - rho) w, after every critic step (DDPG-style; Alg. 2 line 11)"""
     mix: Literal["sum", "update"] = "sum"
-    # `update` (not in the thesis): the step (1 - nu) Adam(grad PPO) + b Adam(grad Q), nu each term's share of it
+    # `update` (not in the thesis): the step (1 - nu) Adam(grad PPO) + nu Adam(grad Q), nu each term's share of it
     """Eq. 36's two terms: `sum`, one loss and one Adam (the thesis); `update`, an Adam each, their steps mixed"""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy"""
@@ -145,9 +145,9 @@ class UsageError(Exception): ...  # bad input: one line on stderr and exit code 
 POSITIVE = """total_timesteps steps_per_epoch buffer_size critic_iters batch_size policy_batch_size pi_iters v_iters
     n_eval_episodes nu_step_every num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
     critic_width critic_depth policy_width policy_depth""".split()
-NON_NEGATIVE, FRACTIONS = ["eval_every", "checkpoint_every"], ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
-ROUND = "epoch"
-steps_per_round = lambda args: args.steps_per_epoch
+NON_NEGATIVE = ["eval_every", "checkpoint_every", "nu_hold_epochs"]
+FRACTIONS = ["nu", "nu_end", "gamma", "gae_lambda", "polyak"]
+ROUND, steps_per_round = "epoch", lambda args: args.steps_per_epoch
 
 
 def cli_defaults(argv) -> Args:
@@ -157,14 +157,14 @@ def cli_defaults(argv) -> Args:
 
 def resolve_args(args: Args) -> Args:
     """The env id that runs, the number of envs and the checks that need them."""
-    env_id, S = resolve_env_id(args.env_id), args.steps_per_epoch
-    num_envs = args.num_envs or max(d for d in range(1, min(S, os.cpu_count() or 1) + 1) if S % d == 0)
-    epochs = args.total_timesteps // S  # Sec. 6.3.5's schedule begins after nu-hold-epochs, if the run gets there
+    env_id, steps = resolve_env_id(args.env_id), args.steps_per_epoch
+    num_envs = args.num_envs or max(d for d in range(1, min(steps, os.cpu_count() or 1) + 1) if steps % d == 0)
+    epochs = args.total_timesteps // steps  # Sec. 6.3.5's schedule begins after nu-hold-epochs, if the run gets there
     held = f"nu is held {args.nu_hold_epochs} epochs, the run has {epochs}"
     for bad, msg in [
-        (S % num_envs, f"--steps-per-epoch ({S}) must be a multiple of --num-envs ({num_envs})"),
-        (args.total_timesteps < S, f"--total-timesteps {args.total_timesteps} is below one epoch ({S} steps)"),
-        (args.buffer_size < S, f"--buffer-size {args.buffer_size} must hold one epoch ({S} transitions)"),
+        (steps % num_envs, f"--steps-per-epoch ({steps}) must be a multiple of --num-envs ({num_envs})"),
+        (args.total_timesteps < steps, f"--total-timesteps {args.total_timesteps} is below one epoch ({steps} steps)"),
+        (args.buffer_size < steps, f"--buffer-size {args.buffer_size} must hold one epoch ({steps} transitions)"),
         (args.nu_end is not None and args.nu_hold_epochs >= epochs, f"--nu-end never takes effect: {held}"),
     ]:
         if bad:
@@ -368,9 +368,9 @@ def model_like(env_id, config):
 
 def evaluate_model(env_id, config, model, seed, n_episodes):
     """What --save-model records and --eval-model repeats: `seed`'s evaluation episodes (config: unused here)."""
-    env = make_env(env_id)()
-    env.reset(seed=seed + EVAL_SEED_OFFSET)
-    return evaluate(env, model[0], n_episodes)
+    with make_env(env_id)() as env:
+        env.reset(seed=seed + EVAL_SEED_OFFSET)
+        return evaluate(env, model[0], n_episodes)
 
 
 # ---------------------------------------------------------------- replay buffer B, kept on the device
@@ -409,7 +409,7 @@ def filled(buf: Buffer) -> Buffer:
 
 def sample_indices(key, buf: Buffer, n, recent=False):
     """eta = random: n indices uniform over the filled part of B; eta = recent: the newest n transitions."""
-    if recent:
+    if recent:  # while B holds fewer than n, all it holds, each as often (within one) as the others
         return (buf.ptr - jnp.minimum(n, buf.size) + jnp.arange(n) % jnp.minimum(n, buf.size)) % len(buf.data.reward)
     return jax.random.randint(key, (n,), 0, buf.size)
 
@@ -428,8 +428,8 @@ def critic_phase(critic, critic_target, opt_state, actor, buf: Buffer, key, args
     opt, polyak = optax.adam(args.critic_lr), args.polyak
 
     def step(carry, k):
-        params, target, opt_state = carry
-        mb = jax.tree.map(lambda d: d[sample_indices(k, buf, args.batch_size)], buf.data)
+        (params, target, opt_state), idx = carry, sample_indices(k, buf, args.batch_size)  # N transitions from B
+        mb = jax.tree.map(lambda d: d[idx], buf.data)
         y = lax.stop_gradient(q_target(eqx.combine(target, static), actor, mb, args.gamma))
         td_loss = lambda c: jnp.mean((c(mb.obs, mb.action) - y) ** 2)  # Eq. 27
         loss, grads = eqx.filter_value_and_grad(td_loss)(eqx.combine(params, static))
@@ -525,8 +525,8 @@ def mixed_update(opt, opt_state, params, g_ppo, g_q, nu, b):
 
 @eqx.filter_jit
 def policy_phase(actor, opt_state, critic, data: OnPolicyBatch, buf: Buffer, key, nu, b, args: Args):
-    """Alg. 2 lines 20-21: pi_iters full-batch Adam steps on Eq. 36, a fresh draw of M states from B per step by eta.
-    Early stop when approx. KL > 1.5 x target (only if nu < 1)."""
+    """Alg. 2 lines 20-21: pi_iters full-batch Adam steps on Eq. 36, M states from B per step by eta (random: a fresh
+    draw each step; recent: the newest M, the same each step). Early stop when approx. KL > 1.5 x target (if nu < 1)."""
     logp_old = lax.stop_gradient(actor.log_prob(data.obs, data.action))
     params, static = eqx.partition(actor, eqx.is_array)
     opt, grad = optax.adam(args.policy_lr), lambda f: eqx.filter_value_and_grad(f, has_aux=True)
@@ -666,7 +666,7 @@ def train(args: Args, run):
         # Alg. 2 lines 13-19 without the control variate: l = A_hat, b = nu (b stays an argument of policy_phase
         # for the control variate's b = 1, Alg. 2 line 16, as in ppgi_cv.py)
         data = OnPolicyBatch(flat(d.obs), flat(d.action), adv)
-        # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states from B drawn by eta
+        # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M states from B drawn by eta (fresh, or the newest M)
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
         gnorms = grad_norms(L.actor, L.critic, data, buf, kp, nu_j, args)  # at theta_k
         actor, opt, pstats = policy_phase(L.actor, L.actor_opt, L.critic, data, buf, kp, nu_j, nu_j, args)

@@ -333,7 +333,8 @@ def collect(name, budget, results_dir, seeds=None):
                 row.update({k: int(row[k]) for k in ("seed", "global_step", "epoch")})
                 row.update({k: float(row[k]) for k in ("value", "wall_time")})
                 earlier.setdefault((row["label"], row["script"], row["env_id"], row["seed"]), []).append(row)
-    all_seeds = sorted(set(exp.budgets[budget].seeds) | set(seeds or ()))
+    # the budget's seeds, those asked for, and those the CSV holds (collected before with --seeds): none dropped
+    all_seeds = sorted(set(exp.budgets[budget].seeds) | set(seeds or ()) | {key[3] for key in earlier})
     rows, missing, kept, runs = [], 0, 0, make_runs(name, budget, results_dir, all_seeds)
     for r in runs:
         key, got = (r.label, r.script, r.env_id, r.seed), progress_of(r.folder) if is_complete(r) else None

@@ -12,6 +12,7 @@ apart); (c) their ratio; (d) seconds per update round split into rollout / criti
 import argparse
 import csv
 import glob
+import importlib
 import os
 import subprocess
 import sys
@@ -53,13 +54,17 @@ def raw_rate(env_id, num_envs, steps):
 
 def training(env_id, rounds, extra, script=None):
     """Run the script for `rounds` update rounds; per-round times come from its progress.csv."""
+    import gymnasium as gym  # noqa: PLC0415
+
     fetch = env_id.startswith("Fetch")
     script = script or ("ppgi_her.py" if fetch else "ppgi.py")
-    per_round = (
-        (50 * int(extra[extra.index("--episodes-per-cycle") + 1]) if "--episodes-per-cycle" in extra else 2500)
-        if fetch
-        else 4000
-    )
+    flag, module = ("--episodes-per-cycle", "ppgi_her") if fetch else ("--steps-per-epoch", "ppgi")
+    defaults = importlib.import_module(module).Args()
+    given = int(extra[extra.index(flag) + 1]) if flag in extra else None
+    if fetch:  # the script's own round: E episodes of the task's T steps (its default E, unless given)
+        per_round = (given or defaults.episodes_per_cycle) * gym.spec(env_id).max_episode_steps
+    else:
+        per_round = given or defaults.steps_per_epoch
     with tempfile.TemporaryDirectory() as d:
         cmd = [
             sys.executable,
@@ -70,8 +75,8 @@ def training(env_id, rounds, extra, script=None):
             str(rounds * per_round),
             *extra,
         ]
-        if fetch:
-            cmd += ["--cycles-per-epoch", str(rounds + 1)]  # no evaluation inside the timed rounds
+        if fetch:  # no evaluation inside the timed rounds: the run's last one evaluates, and is left out below
+            cmd += ["--cycles-per-epoch", str(rounds + 1), "--n-eval-episodes", "1"]
         else:
             cmd += ["--eval-every", "0", "--n-eval-episodes", "1"]
         p = subprocess.run(cmd, cwd=d, capture_output=True, text=True)
@@ -79,7 +84,7 @@ def training(env_id, rounds, extra, script=None):
             sys.exit(f"{script} failed: {p.stderr.strip().splitlines()[-1]}")
         rows = list(csv.DictReader(open(glob.glob(os.path.join(d, "runs", "*", "progress.csv"))[0])))
     wall = np.diff([0.0] + [float(r["wall_time"]) for r in rows])
-    steady = slice(1, len(rows) - (0 if fetch else 1))  # ppgi.py's last epoch also evaluates
+    steady = slice(1, len(rows) - 1)  # the first round compiles; the last also evaluates
     phases = {
         k: np.mean([float(r[f"time/{k}"]) for r in rows[steady]]) for k in ("rollout", "critic", "policy", "value")
     }
@@ -102,6 +107,8 @@ def main():
     ap.add_argument("--num-envs", type=int, default=2)
     ap.add_argument("--scaling", type=int, nargs="*", help="instead: rates against these --num-envs values")
     a = ap.parse_args()
+    if a.rounds < 3:
+        ap.error(f"--rounds must be at least 3 (the first compiles, the last evaluates), got {a.rounds}")
     if a.scaling:
         # 40 episodes per cycle, divisible by 1, 2, 4 and 8 (the default 50 is not)
         print(f"machine: {os.cpu_count()} cores; {a.rounds} rounds per training run; Fetch: --episodes-per-cycle 40\n")

@@ -100,6 +100,7 @@ BAD_INPUTS = [
     (["--num-envs", "3"], "must be a multiple of --num-envs"),
     (["--buffer-size", "10"], "must hold one epoch"),
     (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
+    (["--nu-hold-epochs", "-3", "--nu-end", "0"], "--nu-hold-epochs must be >= 0, got -3"),  # else nu_end from epoch 0
     (["--eval-model", "nope.eqx"], "no saved model at nope.eqx"),
     (["--eval-model", "m.eqx", "--seed", "-1"], "--seed must be in [0, 2^32), got -1"),  # gymnasium's traceback
     (["--eval-model", "m.eqx", "--nu", "5", "--env-id", "HalfCheetah-v5"], "drop --nu"),

@@ -87,6 +87,21 @@ def test_sweep_runs_skips_resumes_and_reruns(tmp_path):
     with open(results / "smoke_small.csv") as f:
         assert f.read() == before
 
+    # a seed collected before with --seeds (here 3, its rows written in) stays when collecting without it
+    with open(results / "smoke_small.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    with open(results / "smoke_small.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows + [r | dict(seed="3") for r in rows])
+    with open(results / "smoke_small.csv") as f:
+        before = f.read()
+    p = run_script(SWEEP, ["smoke", "--collect-only", "--results-dir", str(results)], tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert "2 of 2 runs kept" in p.stderr
+    with open(results / "smoke_small.csv") as f:
+        assert f.read() == before
+
 
 def test_sweep_bad_input_one_line(tmp_path):
     for args, message in (
