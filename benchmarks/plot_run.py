@@ -41,9 +41,10 @@ def main(argv=None):
     goal = "eval/success_rate" in rows[0]
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
     metric = "success_rate" if goal else "episodic_return"
-    for key, style in ((f"eval/{metric}", "o-"), (f"charts/{metric}", "-")):
+    # training success is a 2-episode cycle's (0, 0.5 or 1): faint, under the evaluation's curve
+    for key, style, kw in ((f"charts/{metric}", "-", dict(alpha=0.3, lw=0.6)), (f"eval/{metric}", "o-", {})):
         xs = column(rows, key)
-        axes[0].plot([x for x, _ in xs], [y for _, y in xs], style, ms=3, label=key)
+        axes[0].plot([x for x, _ in xs], [y for _, y in xs], style, ms=3, label=key, **kw)
     axes[0].set_title("evaluation and training")
     for key in ("charts/mu_abs_mean", "charts/mu_out_of_box"):
         xs = column(rows, key)
@@ -60,7 +61,8 @@ def main(argv=None):
         ax.set_xlabel("env steps")
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
-    fig.suptitle(a.title or os.path.basename(os.path.dirname(os.path.abspath(a.progress))), fontsize=10)
+    folder, name = os.path.split(os.path.abspath(a.progress))  # a run folder's name, or a committed copy's own
+    fig.suptitle(a.title or os.path.basename(folder) + ("" if name == "progress.csv" else f"/{name}"), fontsize=10)
     fig.tight_layout()
     fig.savefig(a.png, dpi=110)
     if a.copy_csv:

@@ -76,12 +76,24 @@ def main(argv=None):
     if clash:  # two seeds' copies under one name: the second would overwrite the first
         print(f"plot_seeds.py: error: --copy-csv-to would write two runs as {clash}; copy them apart", file=sys.stderr)
         return 2
+    if not any(pts for *_, pts in runs):
+        print(f"plot_seeds.py: error: no run has a {a.metric} yet: nothing to plot", file=sys.stderr)
+        return 2
+    for (path, *_), name in zip(runs, copies, strict=True):  # every run, with or without an evaluation yet
+        target = os.path.join(a.copy_csv_to, name)
+        if os.path.isfile(target) and os.path.samefile(path, target):
+            continue  # already the copy
+        if os.path.isfile(target):  # a run copied again as it goes on: its longer CSV replaces the copy
+            before = len(read_progress(target))
+            print(f"plot_seeds.py: {target} replaced ({before} rows, now {len(read_progress(path))})", file=sys.stderr)
+        os.makedirs(a.copy_csv_to, exist_ok=True)
+        shutil.copy(path, target)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     head = ["seed", "steps (min) to 0.5", "steps (min) to 0.9", "final", "least after first 0.9"]
     head += ["evals >= 0.8 after it", "steps after it", ">= 0.8 from (min) on", "last step (min)"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
-    for i, (path, seed, pts) in enumerate(runs):
+    for path, seed, pts in runs:
         name = os.path.basename(path) if seed is None else seed
         if not pts:
             print(f"| {name} | no evaluation yet |" + " |" * (len(head) - 2))
@@ -102,9 +114,6 @@ def main(argv=None):
         hold = f"{hold[0]:,} ({hold[1]:.1f})" if hold else "-"
         last = f"{pts[-1][0]:,} ({pts[-1][1]:.1f})"
         print(f"| {name} | {cells[0]} | {cells[1]} | {pts[-1][2]:.2f} | {after} | {share} | {span} | {hold} | {last} |")
-        if a.copy_csv_to:
-            os.makedirs(a.copy_csv_to, exist_ok=True)
-            shutil.copy(path, os.path.join(a.copy_csv_to, copies[i]))
     for ax, xlabel in zip(axes, ("env steps", "minutes (wall clock)"), strict=True):
         ax.set_xlabel(xlabel)
         ax.set_ylabel(a.metric)

@@ -5,12 +5,16 @@ evaluation at or above a threshold. A committed copy of a run's progress.csv (se
 reads the same."""
 
 import csv
+import io
 
 
 def read_progress(path):
-    """The rows of a run's progress.csv (or a copy of it): a list of {column: string}, in the order written."""
+    """The rows of a run's progress.csv (or a copy of it): a list of {column: string}, in the order written. A last
+    row cut short (a copy taken while the run wrote it, a file truncated) is left out, not read as numbers it lacks."""
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        text = f.read()
+    text = text[: text.rfind("\n") + 1]  # the rows the writer ended; a run writes each with its line end
+    return [r for r in csv.DictReader(io.StringIO(text)) if None not in r and None not in r.values()]
 
 
 def first_reaching(points, threshold):

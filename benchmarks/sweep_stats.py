@@ -127,9 +127,9 @@ def summarise(name, budget, est, results_dir):
             )
             if exp.reference:  # the "all tasks" row has none
                 rec["thesis"] = exp.reference.get((tasks[0], label), "") if len(tasks) == 1 else ""
-            if exp.threshold is not None:
+            if exp.threshold is not None:  # task by task, seed by seed, as per_seed_final
                 firsts = []
-                for row in vals[:, 0]:
+                for row in vals.transpose(1, 0, 2).reshape(-1, vals.shape[-1]):
                     hit = first_reaching(zip(steps, row), exp.threshold)
                     firsts.append(str(int(hit[0])) if hit else "-")
                 rec[f"first_step_ge_{exp.threshold}"] = " ".join(firsts)

@@ -1,6 +1,7 @@
 """benchmarks/compare_arms.py: a steady arm and a swinging arm are told apart by every steadiness column, the
 window reads only the end of each run, and bad input is one line and exit code 2; plot_seeds.py names each committed
-copy by its file, and copies each run as its seed, refusing two under one name."""
+copy by its file, and copies each run as its seed (refusing two under one name, saying when a copy is replaced);
+a progress.csv whose last row was cut short reads without it."""
 
 import os
 import sys
@@ -132,3 +133,43 @@ def test_plot_seeds_copies_each_run_as_its_seed_and_refuses_two_under_one_name(t
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(lines) == 1 and "two runs as seed1.csv" in lines[0], p.stderr
     assert not os.listdir(out) and not (tmp_path / "o.png").exists()
+
+
+def test_plot_seeds_copies_again_in_place_replaces_with_a_word_and_copies_runs_without_an_evaluation(tmp_path):
+    """A copy refreshed as its run goes on replaces the old one and says so; a copy given again as an input is left
+    as it is (it was shutil's SameFileError); a run with no evaluation yet is copied too; and inputs with no
+    evaluation at all are one line, exit code 2, and no PNG."""
+    script, out = os.path.join(ROOT, "benchmarks", "plot_seeds.py"), tmp_path / "copies"
+    for name, rows in [("a", "10000,60.0,0.5\n20000,120.0,0.7\n"), ("b", "10000,60.0,\n")]:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(f'{{"seed": {1 if name == "a" else 2}}}')
+        (tmp_path / name / "progress.csv").write_text("global_step,wall_time,eval/success_rate\n" + rows)
+    out.mkdir()
+    (out / "seed1.csv").write_text("global_step,wall_time,eval/success_rate\n10000,60.0,0.5\n")
+    runs = [str(tmp_path / "a" / "progress.csv"), str(tmp_path / "b" / "progress.csv")]
+    p = run_script(script, [str(tmp_path / "o.png"), *runs, "--copy-csv-to", str(out)], tmp_path, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert f"{out / 'seed1.csv'} replaced (1 rows, now 2)" in p.stderr
+    assert sorted(os.listdir(out)) == ["seed1.csv", "seed2.csv"]
+    assert (out / "seed1.csv").read_text() == (tmp_path / "a" / "progress.csv").read_text()
+    p = run_script(script, [str(tmp_path / "p.png"), str(out / "seed1.csv"), "--copy-csv-to", str(out)], tmp_path)
+    assert p.returncode == 0 and "replaced" not in p.stderr, p.stderr
+    p = run_script(script, [str(tmp_path / "q.png"), runs[1]], tmp_path, timeout=60)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and lines == ["plot_seeds.py: error: no run has a eval/success_rate yet: nothing to plot"]
+    assert not (tmp_path / "q.png").exists()
+
+
+def test_a_last_row_cut_short_is_left_out(tmp_path):
+    """A copy taken while the run wrote its last row (or a truncated file) reads as the rows before it: plot_run.py
+    gave a TypeError traceback on the cut row's missing cells, and a cut number would read as another."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    from runs_csv import read_progress  # noqa: PLC0415
+
+    path = tmp_path / "progress.csv"
+    path.write_text("global_step,eval/success_rate,charts/nu\r\n100,0.5,0.8\r\n200,0.6,0.8\r\n300,0.7,0.")
+    assert [r["global_step"] for r in read_progress(path)] == ["100", "200"]
+    path.write_text("global_step,eval/success_rate,charts/nu\r\n100,0.5,0.8\r\n200,0.6\r\n")  # a row short of cells
+    assert [r["global_step"] for r in read_progress(path)] == ["100"]
+    p = run_script(os.path.join(ROOT, "benchmarks", "plot_run.py"), [str(path), str(tmp_path / "r.png")], tmp_path)
+    assert p.returncode == 0 and "1 rows, last step 100" in p.stdout, p.stderr

@@ -185,6 +185,28 @@ def test_success_rates_of_two_tasks_are_averaged_unscaled():
     np.testing.assert_allclose(scores[:, :, 1], [[0.0, 0.1]] * 2)
 
 
+def test_the_all_tasks_row_gives_each_tasks_first_step_at_the_threshold(tmp_path):
+    """The "all" row of a two-task figure's summary lists the first step at its threshold task by task, seed by
+    seed, as per_seed_final does; it gave the first task's alone."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import sweep_stats  # noqa: PLC0415
+    from experiments import EXPERIMENTS  # noqa: PLC0415
+
+    exp = EXPERIMENTS["fig9"]
+    label, (first, second) = next(iter(exp.runs)), exp.env_ids
+    at = {first: 2000, second: 4000}  # where each task's success reaches the threshold
+    rows = [
+        dict(label=label, env_id=env_id, seed=seed, global_step=step, value=float(step >= at[env_id]))
+        for env_id in exp.env_ids
+        for seed in (1, 2)
+        for step in (2000, 4000)
+    ]
+    out = sweep_stats.summarise("fig9", "small", sweep_stats.estimates(exp, rows), str(tmp_path))
+    column = f"first_step_ge_{exp.threshold}"
+    [everything] = [r for r in out if r["env_id"] == "all" and r["label"] == label]
+    assert everything[column] == "2000 2000 4000 4000" and everything["per_seed_final"] == "1 1 1 1"
+
+
 def test_every_experiment_runs_flags_the_scripts_accept():
     """Every run of every experiment and budget (what `--list` prints, and what a Slurm job of 8 CPUs is given)
     parses in its script and passes the script's input checks: a misspelt flag or a value out of range fails here,
