@@ -44,6 +44,8 @@ def parse_sets(ph, pairs, config):
         old = config.get(key)
         if isinstance(old, bool) != isinstance(value, bool) and old is not None:
             raise UsageError(f"--set {pair}: {key} is {old!r} in the run, not a value of that kind")
+        if type(old) is int and key not in floats and type(value) is not int:  # a count: 2.5 would reach the run
+            raise UsageError(f"--set {pair}: {key} is a whole number ({old} in the run)")
         out[key] = float(value) if key in floats and type(value) is int else value
     return out
 
@@ -66,13 +68,18 @@ def fork(ph, src, dst, pairs):
             saved = pickle.load(f)
     except Exception:
         raise UsageError(f"cannot read {ckpt}: it is truncated or not a checkpoint") from None
-    new = cfg | changes
-    names = [f.name for f in fields(ph.Args)]
+    new, names = cfg | changes, [f.name for f in fields(ph.Args)]
+    missing = [k for k in names if k not in new]
+    if missing:  # as --resume would refuse it
+        raise UsageError(f"{src}/config.json has no {missing[0]}: it was written by another version of ppgi_her.py")
     try:  # the script's own checks on the new config (ranges, combinations)
         ph.check_args(ph.Args(**{k: new[k] for k in names}))
     except (ph.UsageError, TypeError) as e:
         raise UsageError(f"the changed config: {e}") from None
-    with open(os.path.join(src, "progress.csv"), "rb") as f:
+    progress = os.path.join(src, "progress.csv")
+    if not os.path.isfile(progress) or os.path.getsize(progress) < saved["progress_bytes"]:  # --resume would refuse
+        raise UsageError(f"{progress} is missing or shorter than its checkpoint: the rows it continues are lost")
+    with open(progress, "rb") as f:
         head = f.read(saved["progress_bytes"])
     saved["config"] = saved["config"] | changes
     record = dict(source=os.path.abspath(src), global_step=saved["global_step"], changes=changes)

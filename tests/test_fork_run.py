@@ -1,6 +1,7 @@
 """benchmarks/fork_run.py: a fork of a ppgi_her.py run goes on from the source's checkpoint exactly as the source
 would (same learner, buffer, RNGs and env states), and differs only where a changed setting makes it; what would not
-fit the checkpoint, or fails the script's checks, is one line and exit code 2, with nothing written."""
+fit the checkpoint, fails the script's checks, or would not resume (an older config, a short progress.csv), is one
+line and exit code 2, with nothing written."""
 
 import csv
 import json
@@ -61,6 +62,7 @@ def test_a_fork_goes_on_as_its_source_would_and_a_change_changes_it(source, tmp_
         (["her_k"], "--set her_k: expected KEY=VALUE"),
         (["clip_target=3"], "--set clip_target=3: clip_target is True in the run, not a value of that kind"),
         (["gamma=2"], "the changed config: --gamma must be in [0, 1], got 2.0"),
+        (["her_k=2.5"], "--set her_k=2.5: her_k is a whole number (8 in the run)"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_code_2(sets, message, source, tmp_path, capsys):
@@ -83,3 +85,26 @@ def test_a_missing_source_or_an_existing_target_is_refused(source, tmp_path, cap
             fork_run.main([*args, "--set", "her_k=2"])
         assert e.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "new").exists()
+
+
+def test_an_older_config_or_a_short_progress_csv_is_refused(source, tmp_path, capsys):
+    """What --resume would refuse in the fork is refused before it is written (they were a KeyError traceback, and a
+    fork that --resume then turned down)."""
+    for broken, message in [
+        (lambda d: (d / "progress.csv").write_text("global_step\n"), "is missing or shorter than its checkpoint"),
+        (lambda d: (d / "progress.csv").unlink(), "is missing or shorter than its checkpoint"),
+        (
+            lambda d: (d / "config.json").write_text(
+                json.dumps({k: v for k, v in json.loads((d / "config.json").read_text()).items() if k != "her_k"})
+            ),
+            "config.json has no her_k: it was written by another version of ppgi_her.py",
+        ),
+    ]:
+        old = shutil.copytree(source, tmp_path / "old", dirs_exist_ok=False)
+        broken(old)
+        with pytest.raises(SystemExit) as e:
+            fork_run.main([str(old), str(tmp_path / "new"), "--set", "gamma=0.9"])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and message in err and err.count("\n") == 1, err
+        assert not (tmp_path / "new").exists()
+        shutil.rmtree(old)
