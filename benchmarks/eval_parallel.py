@@ -22,21 +22,27 @@ import ppgi_her as H  # noqa: E402
 
 
 def learner(env_id, run_dir):
-    """The Learner of a run's checkpoint, or a fresh one; with the buffer shape it was saved beside, and its config."""
-    env = H.make_env(env_id)()
+    """The Learner of a run's checkpoint (on the run's own task and network sizes), or a fresh one on env_id; with the
+    config norm_of reads and what it is."""
+    saved, cfg = None, dict(env_id=env_id)  # a fresh policy: the defaults' clips
+    if run_dir:
+        cfg = H.read_config(run_dir)  # the run's task, not --env-id
+        try:
+            with open(os.path.join(run_dir, H.CHECKPOINT), "rb") as f:
+                saved = pickle.load(f)
+        except Exception:
+            raise H.UsageError(f"cannot read a checkpoint in {run_dir}") from None
+    env = H.make_env(H.resolve_env_id(cfg["env_id"]))()
     (od, gd), ad, T = H.env_dims(env.observation_space), env.action_space.shape[0], env.spec.max_episode_steps
-    actor, critic, value = H.build_models(od, gd, ad, 0.4, jax.random.PRNGKey(0))
+    sizes = (cfg.get("critic_width") or 100, cfg.get("critic_depth") or 2)
+    sizes = sizes, (cfg.get("policy_width", 64), cfg.get("policy_depth", 2))
+    actor, critic, value = H.build_models(od, gd, ad, 0.4, jax.random.PRNGKey(0), *sizes)
     init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))
-    opts = (init(3e-4, actor),) * 2, init(1e-3, critic), init(1e-3, value)
+    actor_opt = init(3e-4, actor) if cfg.get("mix") == "sum" else (init(3e-4, actor),) * 2
+    opts = actor_opt, init(1e-3, critic), init(1e-3, value)
     L = H.Learner(actor, critic, critic, value, *opts, H.RunningStats.init(od), H.RunningStats.init(gd))
-    if not run_dir:
-        return L, dict(env_id=env_id), "a fresh policy"  # the config norm_of reads: the defaults' clips
-    with open(os.path.join(run_dir, H.CHECKPOINT), "rb") as f:
-        saved = pickle.load(f)
-    cfg = saved["config"]
-    size = cfg.get("critic_width", 100), cfg.get("critic_depth", 2)
-    actor, critic, value = H.build_models(od, gd, ad, 0.4, jax.random.PRNGKey(0), size)
-    L = L._replace(actor=actor, critic=critic, critic_target=critic, critic_opt=init(1e-3, critic))
+    if not saved:
+        return L, cfg, "a fresh policy"
     buf = H.buffer_init(cfg["buffer_size"] // T, T, od, gd, ad)
     L, _ = H.put_arrays(saved["arrays"], (L, buf))
     return L, cfg, f"the policy of {run_dir} at step {saved['global_step']}"
@@ -50,12 +56,17 @@ def main():
     ap.add_argument("--num-envs", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
+    try:
+        L, cfg, what = learner(a.env_id, a.run)
+    except H.UsageError as e:
+        print(f"eval_parallel.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    a.env_id = H.resolve_env_id(cfg["env_id"])
     mode, T = gym.vector.AutoresetMode.DISABLED, gym.spec(a.env_id).max_episode_steps
     one, _ = H.make_vector_env(a.env_id, 1, 10_000, mode)  # as ppgi_her.py evaluated until 2026-12-20
     many, _ = H.make_vector_env(a.env_id, a.num_envs, 10_000, mode)
     sequence = H.make_env(a.env_id)()  # the one env whose episodes `many` plays
     sequence.reset(seed=10_000)
-    L, cfg, what = learner(a.env_id, a.run)
     norm = H.norm_of(cfg, L.obs_stats, L.goal_stats)
     print(f"{a.env_id}, {what}, {a.episodes} episodes, {os.cpu_count()} cores:\n")
     print(f"| repeat | one in-process env s | {a.num_envs} env processes s | ratio | success (one, many) | alike |")

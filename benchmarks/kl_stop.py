@@ -181,6 +181,8 @@ def main(argv=None):
         a, step, L, buf = load(ph, args.run)
         exact, sample = measure(ph, a, step, L, buf, args.draws, args.seed)
         n, target = len(exact), a.target_kl
+        T = ph.steps_per_round(a) // a.episodes_per_cycle
+        nu_next = ph.nu_at(step // (a.episodes_per_cycle * T) // a.cycles_per_epoch, a)  # as measure() takes it
         sigma = float(np.exp(np.asarray(L.actor.log_std)).mean())
         print(f"{args.run}: {a.env_id}, {step:,} steps, sigma {sigma:.3f}, {args.draws} draws of D")
         rows = []
@@ -195,6 +197,9 @@ def main(argv=None):
                     f"{r['sample_mean']:.4f} (sd {r['sample_sd']:.4f}, below 0 in {r['sample_below_0']:.0%})"
                 )
         for name, kl in [("exact", exact), ("sample", sample)]:
+            if nu_next >= 1:  # policy_phase stops only while the PPO term has weight: at nu = 1 it takes every step
+                print(f"  steps a stop at {target} lets through, {name}: all {n} (no KL stop at nu = 1)")
+                continue
             let = first_past(kl, target, n)
             print(
                 f"  steps a stop at {target} lets through, {name}: median {np.median(let):.0f}, {let.min()}-{let.max()}"

@@ -69,12 +69,13 @@ def main():
     with tempfile.TemporaryDirectory() as d:
         old = os.path.join(d, "A", a.script)
         os.makedirs(os.path.dirname(old))
+        shown = subprocess.run(["git", "show", f"{a.rev}:{a.script}"], cwd=ROOT, capture_output=True, text=True)
+        if shown.returncode:  # a revision or script git does not know
+            why = (shown.stderr.strip() or "?").splitlines()[0]
+            print(f"speed_ab.py: error: git show {a.rev}:{a.script}: {why}", file=sys.stderr)
+            sys.exit(2)
         with open(old, "w") as f:
-            f.write(
-                subprocess.run(
-                    ["git", "show", f"{a.rev}:{a.script}"], cwd=ROOT, capture_output=True, text=True, check=True
-                ).stdout
-            )
+            f.write(shown.stdout)
         scripts = {"A": old, "B": os.path.join(ROOT, a.script)}
         results = {"A": [], "B": []}
         for i, which in enumerate("ABBA" * a.rounds):
