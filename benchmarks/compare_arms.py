@@ -69,7 +69,7 @@ def steadiness(runs, window, episodes, window_from=None):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("png")
     p.add_argument(
         "--arm",

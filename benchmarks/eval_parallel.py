@@ -49,7 +49,7 @@ def learner(env_id, run_dir):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env-id", default="FetchPush-v4")
     ap.add_argument("--run", help="a ppgi_her.py run folder whose checkpoint's policy evaluates")
     ap.add_argument("--episodes", type=int, default=50)

@@ -92,7 +92,7 @@ def fork(ph, src, dst, pairs):
 
 
 def main(argv=None):
-    p = Parser(description=__doc__.splitlines()[0])
+    p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("src", help="a ppgi_her.py run folder with a checkpoint")
     p.add_argument("dst", help="the new run folder (must not exist)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a setting to change (repeat)")

@@ -119,7 +119,7 @@ def value_fn(value, data, iters, per_iter):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--critic-iters", type=int, default=4000)
     ap.add_argument("--pi-iters", type=int, default=80)
     a = ap.parse_args()
@@ -136,7 +136,7 @@ def main():
     phases = [
         ("critic (batch 64)", a.critic_iters, lambda p: critic_fn(actor, critic, buf, a.critic_iters, 64, p)),
         ("policy (D 4000, M 4000)", a.pi_iters, lambda p: policy_fn(actor, critic, buf, data, a.pi_iters, 4000, p)),
-        ("V (D 4000)", a.pi_iters, lambda p: value_fn(value, data, a.pi_iters, p)),
+        ("V (D 4000, --pi-iters steps)", a.pi_iters, lambda p: value_fn(value, data, a.pi_iters, p)),
     ]
     for name, iters, make in phases:
         f_first, f = timed(make(False))

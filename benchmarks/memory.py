@@ -81,7 +81,7 @@ def read_checkpoint(path):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--buffer-size", type=int, default=1_000_000)
     n = ap.parse_args().buffer_size
     rng = np.random.default_rng(0)

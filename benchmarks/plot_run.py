@@ -24,7 +24,7 @@ def column(rows, key):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("progress", help="a run's progress.csv")
     p.add_argument("png", help="where to write the figure")
     p.add_argument("--copy-csv", help="also copy the CSV here (results are committed beside their figure)")

@@ -56,7 +56,7 @@ def holds_from(points, threshold):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("png")
     p.add_argument("progress", nargs="+", help="progress.csv of each run")
     p.add_argument("--metric", default="eval/success_rate")

@@ -50,7 +50,7 @@ def differing(a, b, ignore):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("rev", help="the other commit (A); B is the working tree")
     ap.add_argument("--script", default="ppgi_her.py")
     ap.add_argument("--steps", type=int, default=40_000, help="--total-timesteps of each run")

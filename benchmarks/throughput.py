@@ -100,7 +100,7 @@ def training(env_id, rounds, extra, script=None):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--envs", nargs="+", default=["FetchPush-v4", "HalfCheetah-v5"])
     ap.add_argument("--rounds", type=int, default=5, help="update rounds per training measurement (>= 3)")
     ap.add_argument("--raw-steps", type=int, default=10000)
