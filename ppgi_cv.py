@@ -858,7 +858,8 @@ def free_memory(proc="/proc"):
 
 def put_arrays(arrays, like):
     """A checkpoint's arrays in the structure of `like`; a replay buffer's, saved to its filled rows, padded with 0.
-    Each is popped from `arrays` as it is placed, so no more than one leaf is held twice on the way."""
+    Each is popped from `arrays` and freed as it is placed, before a device copy is made: beside `like`, the buffer is
+    held once, and one leaf twice on the way."""
     leaves, static = eqx.partition(like, eqx.is_array_like)
     flat, treedef = jax.tree.flatten(leaves)
     specs = [(np.shape(x), x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype) for x in flat]
@@ -867,13 +868,15 @@ def put_arrays(arrays, like):
     if len(arrays) != len(flat) or not all(map(fits, arrays, specs)):
         raise UsageError("the checkpoint's arrays do not fit this run's networks and buffer")
 
-    def place(a, x, shape, dtype):
+    def place(x, shape, dtype):
+        a = arrays.pop(0)  # its last reference (an argument's would be the caller's too, to the return)
         if a.shape != shape:  # numpy's zeros: the rows past the saved ones are backed as they fill
             a, saved = np.zeros(shape, dtype), a
             a[: len(saved)] = saved
+            del saved  # held on through jnp.asarray, these rows would be held three times
         return jnp.asarray(a) if isinstance(x, jax.Array) else a if isinstance(x, np.ndarray) else a.item()
 
-    placed = [place(arrays.pop(0), x, *spec) for x, spec in zip(flat, specs, strict=True)]
+    placed = [place(x, *spec) for x, spec in zip(flat, specs, strict=True)]
     return eqx.combine(jax.tree.unflatten(treedef, placed), static)
 
 

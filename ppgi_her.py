@@ -902,7 +902,7 @@ def train(args: Args, run):
         # --ppo-correction decoupled: b(a|s) of the behaviour policy that sampled D (before this cycle's updates)
         logp_b = behaviour_logp(actor_k, norm_k, obs, goal, action, space, explore) if decoupled else None
         data = OnPolicyBatch(obs, goal, action, adv.T.reshape(-1), logp_b)
-        # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M fresh states (and goals only) from B drawn by eta
+        # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M states (and goals only) from B drawn by eta
         q = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, recent=args.eta == "recent")
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
         gnorms = grad_norms(L.actor, L.critic, norm, data, q.obs[0], q.goal[0], nu_j, args)  # at theta_k
@@ -1064,7 +1064,8 @@ def free_memory(proc="/proc"):
 
 def put_arrays(arrays, like):
     """A checkpoint's arrays in the structure of `like`; a replay buffer's, saved to its filled rows, padded with 0.
-    Each is popped from `arrays` as it is placed, so no more than one leaf is held twice on the way."""
+    Each is popped from `arrays` and freed as it is placed, before a device copy is made: beside `like`, the buffer is
+    held once, and one leaf twice on the way."""
     leaves, static = eqx.partition(like, eqx.is_array_like)
     flat, treedef = jax.tree.flatten(leaves)
     specs = [(np.shape(x), x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype) for x in flat]
@@ -1073,13 +1074,15 @@ def put_arrays(arrays, like):
     if len(arrays) != len(flat) or not all(map(fits, arrays, specs)):
         raise UsageError("the checkpoint's arrays do not fit this run's networks and buffer")
 
-    def place(a, x, shape, dtype):
+    def place(x, shape, dtype):
+        a = arrays.pop(0)  # its last reference (an argument's would be the caller's too, to the return)
         if a.shape != shape:  # numpy's zeros: the rows past the saved ones are backed as they fill
             a, saved = np.zeros(shape, dtype), a
             a[: len(saved)] = saved
+            del saved  # held on through jnp.asarray, these rows would be held three times
         return jnp.asarray(a) if isinstance(x, jax.Array) else a if isinstance(x, np.ndarray) else a.item()
 
-    placed = [place(arrays.pop(0), x, *spec) for x, spec in zip(flat, specs, strict=True)]
+    placed = [place(x, *spec) for x, spec in zip(flat, specs, strict=True)]
     return eqx.combine(jax.tree.unflatten(treedef, placed), static)
 
 

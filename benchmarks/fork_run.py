@@ -44,7 +44,7 @@ def parse_sets(ph, pairs, config):
         old = config.get(key)
         if isinstance(old, bool) != isinstance(value, bool) and old is not None:
             raise UsageError(f"--set {pair}: {key} is {old!r} in the run, not a value of that kind")
-        if type(old) is int and key not in floats and type(value) is not int:  # a count: 2.5 would reach the run
+        if type(old) is int and key not in floats and type(value) not in (int, type(None)):  # a count, or unset
             raise UsageError(f"--set {pair}: {key} is a whole number ({old} in the run)")
         out[key] = float(value) if key in floats and type(value) is int else value
     return out

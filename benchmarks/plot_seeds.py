@@ -79,7 +79,7 @@ def main(argv=None):
     if not any(pts for *_, pts in runs):
         print(f"plot_seeds.py: error: no run has a {a.metric} yet: nothing to plot", file=sys.stderr)
         return 2
-    for (path, *_), name in zip(runs, copies, strict=True):  # every run, with or without an evaluation yet
+    for (path, *_), name in zip(runs, copies, strict=True) if a.copy_csv_to else ():  # each, evaluated yet or not
         target = os.path.join(a.copy_csv_to, name)
         if os.path.isfile(target) and os.path.samefile(path, target):
             continue  # already the copy

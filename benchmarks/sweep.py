@@ -334,7 +334,8 @@ def collect(name, budget, results_dir, seeds=None):
                 row.update({k: float(row[k]) for k in ("value", "wall_time")})
                 earlier.setdefault((row["label"], row["script"], row["env_id"], row["seed"]), []).append(row)
     # the budget's seeds, those asked for, and those the CSV holds (collected before with --seeds): none dropped
-    all_seeds = sorted(set(exp.budgets[budget].seeds) | set(seeds or ()) | {key[3] for key in earlier})
+    asked = set(exp.budgets[budget].seeds) | set(seeds or ())
+    all_seeds = sorted(asked | {key[3] for key in earlier})
     rows, missing, kept, runs = [], 0, 0, make_runs(name, budget, results_dir, all_seeds)
     for r in runs:
         key, got = (r.label, r.script, r.env_id, r.seed), progress_of(r.folder) if is_complete(r) else None
@@ -343,7 +344,7 @@ def collect(name, budget, results_dir, seeds=None):
             kept += 1
             continue
         if got is None:
-            missing += 1
+            missing += r.seed in asked  # a seed only the CSV holds may have had only some of the runs
             continue
         for p in got[1]:
             if p.get(exp.metric, "") != "":

@@ -110,7 +110,7 @@ def main():
     if a.rounds < 3:
         ap.error(f"--rounds must be at least 3 (the first compiles, the last evaluates), got {a.rounds}")
     if a.scaling:
-        # 40 episodes per cycle, divisible by 1, 2, 4 and 8 (the default 50 is not)
+        # 40 episodes per cycle, divisible by 1, 2, 4 and 8 (the default 2 is not)
         print(f"machine: {os.cpu_count()} cores; {a.rounds} rounds per training run; Fetch: --episodes-per-cycle 40\n")
         print("| env | num_envs | raw env steps/s | training steps/s | ratio | s/round | rollout s | updates s |")
         print("|---|---|---|---|---|---|---|---|")

@@ -154,16 +154,18 @@ def test_plot_seeds_copies_again_in_place_replaces_with_a_word_and_copies_runs_w
     assert (out / "seed1.csv").read_text() == (tmp_path / "a" / "progress.csv").read_text()
     p = run_script(script, [str(tmp_path / "p.png"), str(out / "seed1.csv"), "--copy-csv-to", str(out)], tmp_path)
     assert p.returncode == 0 and "replaced" not in p.stderr, p.stderr
+    p = run_script(script, [str(tmp_path / "r.png"), *runs], tmp_path, timeout=60)  # no --copy-csv-to: a plot alone
+    assert p.returncode == 0 and (tmp_path / "r.png").stat().st_size > 0 and "| 1 | 10,000 (1.0)" in p.stdout, p.stderr
     p = run_script(script, [str(tmp_path / "q.png"), runs[1]], tmp_path, timeout=60)
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 2 and lines == ["plot_seeds.py: error: no run has a eval/success_rate yet: nothing to plot"]
     assert not (tmp_path / "q.png").exists()
 
 
-def test_a_last_row_cut_short_is_left_out(tmp_path):
+def test_a_last_row_cut_short_is_left_out(tmp_path, monkeypatch):
     """A copy taken while the run wrote its last row (or a truncated file) reads as the rows before it: plot_run.py
     gave a TypeError traceback on the cut row's missing cells, and a cut number would read as another."""
-    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "benchmarks"))
     from runs_csv import read_progress  # noqa: PLC0415
 
     path = tmp_path / "progress.csv"

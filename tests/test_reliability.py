@@ -552,6 +552,30 @@ def test_a_buffer_larger_than_the_free_memory_is_refused_before_it_is_allocated(
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
+def test_a_saved_leaf_is_freed_before_its_device_copy_is_made(script, monkeypatch):
+    """A buffer saved to its filled rows is padded on the host, then copied to the device: the saved rows are freed
+    in between, or a resumed JAX buffer would hold them three times (saved, padded, on the device) at its peak."""
+    import jax.numpy as jnp
+
+    m = importlib.import_module(script[:-3])
+    arrays = [np.arange(3, dtype=np.float32)]
+    saved, freed = weakref.ref(arrays[0]), []
+
+    class Jnp:  # jnp, whose asarray first notes whether the saved rows are gone
+        def __getattr__(self, name):
+            return getattr(jnp, name)
+
+        def asarray(self, x):
+            freed.append(saved() is None)
+            return jnp.asarray(x)
+
+    monkeypatch.setattr(m, "jnp", Jnp())
+    (placed,) = m.put_arrays(arrays, (jnp.zeros(6, jnp.float32),))
+    assert freed == [True] and placed.tolist() == [0, 1, 2, 0, 0, 0] and arrays == []
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.skipif(importlib.import_module("jax").default_backend() != "cpu", reason="a GPU's memory is XLA's")
 def test_a_resumed_buffer_of_jax_arrays_counts_twice_against_the_free_memory(tmp_path, script, monkeypatch):
     """Resumed, the checkpoint's copy of a buffer of JAX arrays (ppgi.py's, XLA's memory written at once) is put
     beside the one allocated before that is dropped; numpy's (ppgi_her.py's) takes no second backing."""

@@ -185,10 +185,10 @@ def test_success_rates_of_two_tasks_are_averaged_unscaled():
     np.testing.assert_allclose(scores[:, :, 1], [[0.0, 0.1]] * 2)
 
 
-def test_the_all_tasks_row_gives_each_tasks_first_step_at_the_threshold(tmp_path):
+def test_the_all_tasks_row_gives_each_tasks_first_step_at_the_threshold(tmp_path, monkeypatch):
     """The "all" row of a two-task figure's summary lists the first step at its threshold task by task, seed by
     seed, as per_seed_final does; it gave the first task's alone."""
-    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "benchmarks"))
     import sweep_stats  # noqa: PLC0415
     from experiments import EXPERIMENTS  # noqa: PLC0415
 
