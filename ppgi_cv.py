@@ -1019,13 +1019,24 @@ class Run(contextlib.ExitStack):
         print(f"model saved to {path}", file=sys.stderr)
 
 
+# Args fields added since runs were first written, each with the value that reproduces a run without it: ppgi_her.py's
+# Q-term states M were --batch-size's N before --policy-batch-size (ppgi.py and ppgi_cv.py have always had it)
+ADDED = dict(policy_batch_size=lambda cfg: cfg.get("batch_size"))
+
+
+def with_added(cfg) -> dict:
+    """A config or checkpoint written before some of Args' fields existed, with the values that reproduce it."""
+    names = {f.name for f in fields(Args)}
+    return {k: f(cfg) for k, f in ADDED.items() if k in names and k not in cfg} | cfg
+
+
 def read_config(run_dir) -> dict:
     """A run folder's config.json, which must be a run of this script."""
     path = os.path.join(run_dir, "config.json")
     with contextlib.suppress(OSError, ValueError, KeyError, TypeError), open(path) as f:  # missing, not a JSON dict
         cfg = json.load(f)
         if cfg["script"] == SCRIPT and "env_id" in cfg:
-            return cfg
+            return with_added(cfg)
     raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
 
 
@@ -1047,7 +1058,7 @@ def load_run(args: Args, given):
     try:
         with open(path, "rb") as f:
             saved = pickle.load(f)  # a pickle (the locomotion envs' MjData too): load only checkpoints you trust
-        script, theirs, progress_bytes = saved["script"], saved["config"], saved["progress_bytes"]
+        script, theirs, progress_bytes = saved["script"], with_added(saved["config"]), saved["progress_bytes"]
     except Exception:
         raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
     if script != SCRIPT:

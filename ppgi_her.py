@@ -114,7 +114,9 @@ class Args:
     critic_iters: int = 40
     """critic minibatch steps per cycle (Sec. 5.3; Appendix A.3 says 80, the original code used 40)"""
     batch_size: Annotated[int | None, unset("INT", "per task")] = None
-    """batch N (critic) = M (Q term); default 1024 (thesis: 4096, FetchReach 1024: 4 MPI workers x 1024 / 256)"""
+    """batch N of each critic step: 1024 (thesis: 4096, FetchReach 1024: its 4 MPI workers x 1024 / 256)"""
+    policy_batch_size: Annotated[int | None, unset("INT", "--batch-size")] = None
+    """M: Q-term states and goals from B, drawn afresh each policy step (Alg. 2 line 20); the thesis sets M = N"""
     critic_lr: float = 1e-3
     """Adam learning rate of the off-policy critic Q_w"""
     polyak: float = 0.95
@@ -183,8 +185,8 @@ class UsageError(Exception): ...  # bad input: one line on stderr and exit code 
 
 # Range tables (checked first), and the update round of Alg. 2
 POSITIVE = """total_timesteps episodes_per_cycle buffer_size critic_iters pi_iters v_iters n_eval_episodes nu_step_every
-    cycles_per_epoch batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl nu_step
-    critic_width critic_depth policy_width policy_depth noise_eps norm_clip norm_clip_positions""".split()
+    cycles_per_epoch batch_size policy_batch_size num_envs critic_lr policy_lr vf_lr policy_std clip_coef target_kl
+    nu_step critic_width critic_depth policy_width policy_depth noise_eps norm_clip norm_clip_positions""".split()
 NON_NEGATIVE = ["her_k", "checkpoint_every", "action_l2", "nu_hold_epochs"]
 FRACTIONS = ["nu", "nu_end", "gamma", "gae_lambda", "polyak", "random_eps"]
 ROUND = "cycle"
@@ -235,6 +237,7 @@ def resolve_args(args: Args) -> Args:
         if bad:
             raise UsageError(msg)
     defaults = dict(batch_size=args.batch_size or batch_size, cycles_per_epoch=args.cycles_per_epoch or cycles, **task)
+    defaults |= dict(policy_batch_size=args.policy_batch_size or defaults["batch_size"])
     defaults |= dict(total_timesteps=total, nu=(0.4 if reach else 0.8) if args.nu is None else args.nu)  # Fig. 8a, 12
     epochs = total // (E * T * defaults["cycles_per_epoch"])  # Sec. 6.3.5's schedule: hold 40%, then a step every 10%
     hold, every = (400, 100) if args.thesis_settings else (round(0.4 * epochs), max(1, round(0.1 * epochs)))
@@ -903,7 +906,7 @@ def train(args: Args, run):
         logp_b = behaviour_logp(actor_k, norm_k, obs, goal, action, space, explore) if decoupled else None
         data = OnPolicyBatch(obs, goal, action, adv.T.reshape(-1), logp_b)
         # Alg. 2 lines 20-21: pi_iters steps on Eq. 36, each with M states (and goals only) from B drawn by eta
-        q = sample_batches(buf, rng, args.pi_iters, args.batch_size, future_p, recent=args.eta == "recent")
+        q = sample_batches(buf, rng, args.pi_iters, args.policy_batch_size, future_p, recent=args.eta == "recent")
         nu_j = jnp.asarray(nu, jnp.float32)  # an array, not a static value: annealing never recompiles
         gnorms = grad_norms(L.actor, L.critic, norm, data, q.obs[0], q.goal[0], nu_j, args)  # at theta_k
         actor, opt, pstats = policy_phase(L.actor, L.actor_opt, L.critic, norm, data, q.obs, q.goal, nu_j, nu_j, args)
@@ -1225,13 +1228,24 @@ class Run(contextlib.ExitStack):
         print(f"model saved to {path}", file=sys.stderr)
 
 
+# Args fields added since runs were first written, each with the value that reproduces a run without it: ppgi_her.py's
+# Q-term states M were --batch-size's N before --policy-batch-size (ppgi.py and ppgi_cv.py have always had it)
+ADDED = dict(policy_batch_size=lambda cfg: cfg.get("batch_size"))
+
+
+def with_added(cfg) -> dict:
+    """A config or checkpoint written before some of Args' fields existed, with the values that reproduce it."""
+    names = {f.name for f in fields(Args)}
+    return {k: f(cfg) for k, f in ADDED.items() if k in names and k not in cfg} | cfg
+
+
 def read_config(run_dir) -> dict:
     """A run folder's config.json, which must be a run of this script."""
     path = os.path.join(run_dir, "config.json")
     with contextlib.suppress(OSError, ValueError, KeyError, TypeError), open(path) as f:  # missing, not a JSON dict
         cfg = json.load(f)
         if cfg["script"] == SCRIPT and "env_id" in cfg:
-            return cfg
+            return with_added(cfg)
     raise UsageError(f"{path} is missing or is not the config of a {SCRIPT} run")
 
 
@@ -1253,7 +1267,7 @@ def load_run(args: Args, given):
     try:
         with open(path, "rb") as f:
             saved = pickle.load(f)  # a pickle (the locomotion envs' MjData too): load only checkpoints you trust
-        script, theirs, progress_bytes = saved["script"], saved["config"], saved["progress_bytes"]
+        script, theirs, progress_bytes = saved["script"], with_added(saved["config"]), saved["progress_bytes"]
     except Exception:
         raise UsageError(f"cannot read {path}: it is truncated or not a checkpoint") from None
     if script != SCRIPT:

@@ -174,9 +174,9 @@ def progress(cwd):
 
 
 # Each option reaches the kernels: switched off inside the script (a one-line defect such as `if args.clip_target:`
-# made `if False:`, `action_l2` not passed to q_loss, `future_p` fixed, `explore` not passed to make_policy or fixed
-# at App. A.5's (0.2, 0.6), the normaliser's update skipped), the run with it would equal the run without it. --mix
-# is tests/test_mix.py's.
+# made `if False:`, `action_l2` not passed to q_loss, M drawn at N, `future_p` fixed, `explore` not passed to
+# make_policy or fixed at App. A.5's (0.2, 0.6), the normaliser's update skipped), the run with it would equal the run
+# without it. --mix is tests/test_mix.py's.
 FLIPPED = [  # (flag, a column the option changes in the first rows)
     (["--no-clip-target"], "losses/q_target_mean"),
     (["--action-l2", "0"], "losses/policy_loss"),
@@ -189,6 +189,7 @@ FLIPPED = [  # (flag, a column the option changes in the first rows)
     (["--norm-clip-positions", "1"], "losses/qf_loss"),
     (["--ppo-correction", "decoupled"], "losses/approx_kl"),
     (["--kl-estimate", "exact"], "losses/approx_kl"),
+    (["--policy-batch-size", "16"], "losses/q_objective"),
 ]
 
 

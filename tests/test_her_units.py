@@ -522,6 +522,23 @@ def test_resume_refuses_a_config_whose_defaults_have_moved_since(tmp_path):
                 H.load_run(H.Args(resume=str(run)), ["--resume"])
 
 
+def test_a_config_written_before_a_field_existed_resumes_with_the_value_that_reproduces_it(tmp_path):
+    """--policy-batch-size came after runs were written with M = --batch-size and no such field: their config.json
+    and checkpoint resume with M = their N (ADDED), not refused as another version's. Defect it fails on: ADDED
+    left out of read_config or of the checkpoint's config (refused in one line as another version's, or as another
+    run's checkpoint)."""
+    cfg = asdict(H.resolve_args(H.Args(env_id="FetchSlide-v4", batch_size=2048))) | dict(script=H.SCRIPT)
+    old = {k: v for k, v in cfg.items() if k != "policy_batch_size"}
+    run = tmp_path / "old"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(old))
+    (run / H.CHECKPOINT).write_bytes(pickle.dumps(dict(script=H.SCRIPT, config=old, global_step=0, progress_bytes=0)))
+    (run / "progress.csv").write_text("")
+    args = H.load_run(H.Args(resume=str(run)), ["--resume"])[0]
+    assert (args.batch_size, args.policy_batch_size) == (2048, 2048)
+    assert args == H.check_args(H.Args(**{k: v for k, v in cfg.items() if k != "script"}))
+
+
 def test_an_nu_end_the_run_never_reaches_is_refused():
     """An annealing whose hold outlasts the run would leave nu where it started without a word: refused, one line.
     A last, partial epoch counts (600.1k steps at the defaults are 61 epochs, the last one cycle long)."""

@@ -101,7 +101,8 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # 0 / +4 / 0: cv_learning_signal, Alg. 2 lines 13-19's l = A_hat - A_w as a function, so a test checks A_w's sign.
 # -3 / -3 / -7: a read for readability (one NOTICES comment, grad_norms' dict, pstats split; in ppgi_her.py also
 # grad's closure and NON_NEGATIVE / FRACTIONS on a line each); tiny runs' CSVs and saved models are unchanged.
-CEILINGS = {"ppgi.py": 705, "ppgi_cv.py": 742, "ppgi_her.py": 948}
+# 0 / 0 / +3: --policy-batch-size, M apart from N (Alg. 2 line 20's M states; ppgi.py's and ppgi_cv.py's flag).
+CEILINGS = {"ppgi.py": 705, "ppgi_cv.py": 742, "ppgi_her.py": 951}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
