@@ -16,11 +16,11 @@ the spread of a seed's evaluations about its own mean beside the spread that the
 little more than the sampling spread.
 """
 
-import argparse
 import math
 import sys
 
 import matplotlib
+from cli import Parser, usage_errors
 from runs_csv import first_reaching, read_progress
 
 matplotlib.use("Agg")
@@ -69,7 +69,7 @@ def steadiness(runs, window, episodes, window_from=None):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("png")
     p.add_argument(
         "--arm",
@@ -87,7 +87,8 @@ def main(argv=None):
     p.add_argument("--until", type=int, help="read every run only to this env step: arms stopped at different steps")
     p.add_argument("--eval-episodes", type=int, default=50, help="episodes per evaluation (for the sampling spread)")
     p.add_argument("--title", default="")
-    a = p.parse_args(argv)
+    with usage_errors("compare_arms.py"):
+        a = p.parse_args(argv)
     for flag, v in (("--window", a.window), ("--eval-episodes", a.eval_episodes)):
         if v <= 0:
             print(f"compare_arms.py: error: {flag} must be positive, got {v}", file=sys.stderr)

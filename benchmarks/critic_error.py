@@ -29,7 +29,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from gripper_paths import Parser, UsageError, config_of, global_step_of, usage_errors, write_table  # noqa: E402
+from cli import Parser, UsageError, usage_errors  # noqa: E402
+from gripper_paths import config_of, global_step_of, write_table  # noqa: E402
 
 COLUMNS = ["source", "global_step", "goal", "episodes", "states", "q_mean", "return_mean", "bias", "rmse", "corr"]
 

@@ -5,7 +5,6 @@ per evaluation and whether the two score alike (they must: evaluation plays one 
     python benchmarks/eval_parallel.py --run runs/FetchPush-v4__ppgi_her__1__1797739721   # a run's checkpoint
 """
 
-import argparse
 import os
 import pickle
 import sys
@@ -17,6 +16,8 @@ import jax
 import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from cli import Parser, usage_errors  # noqa: E402
 
 import ppgi_her as H  # noqa: E402
 
@@ -49,13 +50,14 @@ def learner(env_id, run_dir):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env-id", default="FetchPush-v4")
     ap.add_argument("--run", help="a ppgi_her.py run folder whose checkpoint's policy evaluates")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--num-envs", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
-    a = ap.parse_args()
+    with usage_errors("eval_parallel.py"):
+        a = ap.parse_args()
     try:
         L, cfg, what = learner(a.env_id, a.run)
     except H.UsageError as e:

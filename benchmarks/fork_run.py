@@ -21,7 +21,7 @@ from dataclasses import fields
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from gripper_paths import Parser, UsageError, usage_errors  # noqa: E402
+from cli import Parser, UsageError, usage_errors  # noqa: E402
 
 # what a checkpoint's arrays and host state do not depend on (ppgi_her.py's Args fields)
 CHANGEABLE = """nu nu_end nu_hold_epochs nu_step nu_step_every eta her her_k gamma gae_lambda critic_iters batch_size

@@ -16,8 +16,6 @@ A model is a `model.eqx` of `ppgi_her.py --save-model` (config.json beside it) o
 the PNG and, beside it, a CSV of the paths (model, episode, t, gripper x y z, object x y z, goal x y z).
 """
 
-import argparse
-import contextlib
 import csv
 import glob
 import json
@@ -29,26 +27,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-
-class UsageError(Exception):
-    """Bad input: one line on stderr, exit code 2."""
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse with its errors raised as UsageError, so that `usage_errors` prints them as one line."""
-
-    def error(self, message):
-        raise UsageError(message)
-
-
-@contextlib.contextmanager
-def usage_errors(script):
-    """The body of a benchmark tool's main: a UsageError inside is one line on stderr and exit code 2."""
-    try:
-        yield
-    except UsageError as e:
-        print(f"{script}: error: {e}", file=sys.stderr)
-        sys.exit(2)
+from cli import Parser, UsageError, usage_errors  # noqa: E402
 
 
 def write_table(path, rows, columns=None, digits=None):

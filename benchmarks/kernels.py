@@ -7,7 +7,6 @@ in how the loop runs (XLA's scan vs Python dispatch per step), not in the update
     python benchmarks/kernels.py            # HalfCheetah-v5 shapes (obs 17, act 6), ppgi.py's kernels
 """
 
-import argparse
 import dataclasses
 import math
 import os
@@ -21,6 +20,8 @@ import numpy as np
 import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from cli import Parser, usage_errors  # noqa: E402
+
 import ppgi  # noqa: E402
 
 OD, AD = 17, 6
@@ -119,10 +120,11 @@ def value_fn(value, data, iters, per_iter):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--critic-iters", type=int, default=4000)
     ap.add_argument("--pi-iters", type=int, default=80)
-    a = ap.parse_args()
+    with usage_errors("kernels.py"):
+        a = ap.parse_args()
     actor, critic, value, buf, data = setup()
     print(
         f"machine: {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}; ppgi.py kernels, "

@@ -28,7 +28,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from gripper_paths import Parser, UsageError, config_of, usage_errors, write_table  # noqa: E402
+from cli import Parser, UsageError, usage_errors  # noqa: E402
+from gripper_paths import config_of, write_table  # noqa: E402
 
 COLUMNS = ["source", "global_step", "step", "exact_mean", "exact_sd", "sample_mean", "sample_sd", "sample_below_0"]
 

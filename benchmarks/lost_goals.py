@@ -38,8 +38,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+from cli import Parser, UsageError, usage_errors  # noqa: E402
 from critic_error import load  # noqa: E402
-from gripper_paths import Parser, UsageError, usage_errors, write_table  # noqa: E402
+from gripper_paths import write_table  # noqa: E402
 
 CLASSES = (
     "held at the goal",

@@ -6,7 +6,6 @@ the buffer's bytes, the process's resident memory before and after, and the chec
 read times. Usage: python benchmarks/memory.py [--buffer-size 1000000]
 """
 
-import argparse
 import os
 import pickle
 import sys
@@ -19,6 +18,8 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+from cli import Parser, usage_errors  # noqa: E402
+
 import ppgi  # noqa: E402
 import ppgi_her  # noqa: E402
 
@@ -81,9 +82,10 @@ def read_checkpoint(path):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--buffer-size", type=int, default=1_000_000)
-    n = ap.parse_args().buffer_size
+    with usage_errors("memory.py"):
+        n = ap.parse_args().buffer_size
     rng = np.random.default_rng(0)
 
     # ppgi_her.py, FetchPush-v4: obs 25, goal 3, action 4, 50-step episodes

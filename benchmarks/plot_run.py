@@ -7,12 +7,12 @@ components outside the action box; mean Q(s, mu) on the Q-term states with the c
 the policy steps taken before the KL stop.
 """
 
-import argparse
 import os
 import shutil
 import sys
 
 import matplotlib
+from cli import Parser, usage_errors
 from runs_csv import read_progress
 
 matplotlib.use("Agg")
@@ -24,12 +24,13 @@ def column(rows, key):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("progress", help="a run's progress.csv")
     p.add_argument("png", help="where to write the figure")
     p.add_argument("--copy-csv", help="also copy the CSV here (results are committed beside their figure)")
     p.add_argument("--title", default=None)
-    a = p.parse_args(argv)
+    with usage_errors("plot_run.py"):
+        a = p.parse_args(argv)
     try:
         rows = read_progress(a.progress)
     except OSError as e:

@@ -6,7 +6,6 @@ it stays >= 0.8.
     python benchmarks/plot_seeds.py benchmarks/results/<name>.png runs/*/progress.csv [--copy-csv-to DIR]
 """
 
-import argparse
 import functools
 import json
 import os
@@ -15,6 +14,7 @@ import shutil
 import sys
 
 import matplotlib
+from cli import Parser, usage_errors
 from runs_csv import first_reaching, read_progress
 
 matplotlib.use("Agg")
@@ -56,14 +56,15 @@ def holds_from(points, threshold):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("png")
     p.add_argument("progress", nargs="+", help="progress.csv of each run")
     p.add_argument("--metric", default="eval/success_rate")
     p.add_argument("--title", default="")
     p.add_argument("--copy-csv-to", help="copy each progress.csv here as seed<N>.csv (committed beside the figure)")
     p.add_argument("--label-by", default="seed", help="config.json fields that name each run, comma-separated")
-    a = p.parse_args(argv)
+    with usage_errors("plot_seeds.py"):
+        a = p.parse_args(argv)
     runs = []
     for path in a.progress:
         try:

@@ -8,7 +8,6 @@ a machine that slows down or speeds up over the measurement weighs on both alike
     python benchmarks/speed_ab.py 97a2371 --steps 100000 --rounds 2 -- --env-id FetchPickAndPlace-v4
 """
 
-import argparse
 import glob
 import os
 import subprocess
@@ -16,6 +15,7 @@ import sys
 import tempfile
 
 import numpy as np
+from cli import Parser, usage_errors
 from runs_csv import read_progress
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -50,7 +50,7 @@ def differing(a, b, ignore):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("rev", help="the other commit (A); B is the working tree")
     ap.add_argument("--script", default="ppgi_her.py")
     ap.add_argument("--steps", type=int, default=40_000, help="--total-timesteps of each run")
@@ -64,7 +64,8 @@ def main():
             [],
         )
     )
-    a = ap.parse_args(own)  # what follows `--` goes to both runs
+    with usage_errors("speed_ab.py"):
+        a = ap.parse_args(own)  # what follows `--` goes to both runs
     argv = ["--total-timesteps", str(a.steps), *extra]
     with tempfile.TemporaryDirectory() as d:
         old = os.path.join(d, "A", a.script)

@@ -63,16 +63,13 @@ import sys
 import time
 from dataclasses import dataclass
 
+from cli import Parser, UsageError
 from experiments import EXPERIMENTS
 from runs_csv import read_progress
 from sweep_stats import estimates, plot, summarise, write_csv
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "benchmarks", "results")
-
-
-class UsageError(Exception):
-    """Bad input: one line on stderr, exit code 2."""
 
 
 # ---------------------------------------------------------------- runs
@@ -376,13 +373,8 @@ def collect(name, budget, results_dir, seeds=None):
 
 
 # ---------------------------------------------------------------- command line
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # argparse's usage + message becomes our one line
-        raise UsageError(message)
-
-
 def parse(argv):
-    p = _Parser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("experiments", nargs="*", help=f"one or more of: {', '.join(EXPERIMENTS)}")
     p.add_argument(
         "--budget", default="small", help="small (this machine), full (the thesis'; a cluster) or fast (fig12, fig13)"

@@ -9,7 +9,6 @@ apart); (c) their ratio; (d) seconds per update round split into rollout / criti
     python benchmarks/throughput.py --scaling 1 2 4 8      # training steps/s against --num-envs
 """
 
-import argparse
 import csv
 import glob
 import importlib
@@ -20,6 +19,7 @@ import tempfile
 import time
 
 import numpy as np
+from cli import Parser, UsageError, usage_errors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -100,15 +100,16 @@ def training(env_id, rounds, extra, script=None):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--envs", nargs="+", default=["FetchPush-v4", "HalfCheetah-v5"])
     ap.add_argument("--rounds", type=int, default=5, help="update rounds per training measurement (>= 3)")
     ap.add_argument("--raw-steps", type=int, default=10000)
     ap.add_argument("--num-envs", type=int, default=2)
     ap.add_argument("--scaling", type=int, nargs="*", help="instead: rates against these --num-envs values")
-    a = ap.parse_args()
-    if a.rounds < 3:
-        ap.error(f"--rounds must be at least 3 (the first compiles, the last evaluates), got {a.rounds}")
+    with usage_errors("throughput.py"):
+        a = ap.parse_args()
+        if a.rounds < 3:
+            raise UsageError(f"--rounds must be at least 3 (the first compiles, the last evaluates), got {a.rounds}")
     if a.scaling:
         # 40 episodes per cycle, divisible by 1, 2, 4 and 8 (the default 2 is not)
         print(f"machine: {os.cpu_count()} cores; {a.rounds} rounds per training run; Fetch: --episodes-per-cycle 40\n")
