@@ -110,7 +110,8 @@ def test_the_readme_states_ppgi_her_defaults_as_the_script_resolves_them():
     # the flags table: "| `--episodes-per-cycle`, ... | 2 x 50 steps per cycle, an epoch every 10k steps (FetchReach
     # 2k), N = M = 1024"
     row = got(r"\| (\d+) x 50 steps per cycle, an epoch every (\d+)k steps \(FetchReach (\d+)k\), N = M = (\d+)")
-    assert row == [push.episodes_per_cycle, steps(push), steps(reach), push.batch_size]
+    row.append(row[-1])  # N = M
+    assert row == [push.episodes_per_cycle, steps(push), steps(reach), push.batch_size, push.policy_batch_size]
     # "- On FetchPickAndPlace and FetchSlide, DDPG + HER's critic 3 x 256, gamma 0.98 and exploration 0.3 / 0.2 (...),
     # 1.3M and 2M steps; on FetchPickAndPlace also HER's K at 16 and the positions' input clip at 10 stds (...). With
     # the thesis' 2 x 100, 0.99 and 0.2 / 0.6, ..."
