@@ -830,6 +830,17 @@ class Learner(NamedTuple):
     goal_stats: RunningStats
 
 
+def init_learner(args: Args, obs_dim, goal_dim, act_dim) -> Learner:
+    """theta, w = w', u at their initialisation (seeded by --seed), their Adam states and empty normaliser stats."""
+    sizes = (args.critic_width, args.critic_depth), (args.policy_width, args.policy_depth)
+    key = jax.random.PRNGKey(args.seed)
+    actor, critic, value = build_models(obs_dim, goal_dim, act_dim, args.policy_std, key, *sizes)
+    init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # the kernels' Adam states
+    actor_opt = init(args.policy_lr, actor) if args.mix == "sum" else (init(args.policy_lr, actor),) * 2  # a term each
+    opts = actor_opt, init(args.critic_lr, critic), init(args.vf_lr, value)
+    return Learner(actor, critic, critic, value, *opts, RunningStats.init(obs_dim), RunningStats.init(goal_dim))
+
+
 def nu_at(epoch, args) -> float:
     """Sec. 6.3.5 annealing: hold nu for nu_hold_epochs, then move it by nu_step every nu_step_every epochs."""
     if args.nu_end is None or epoch < args.nu_hold_epochs:
@@ -852,13 +863,7 @@ def train(args: Args, run):
     eval_env.reset(seed=args.seed + EVAL_SEED_OFFSET)
     compute_reward = eval_env.unwrapped.compute_reward  # stateless, vectorised over a batch
     (obs_dim, goal_dim), act_dim = env_dims(envs.single_observation_space), envs.single_action_space.shape[0]
-    sizes = (args.critic_width, args.critic_depth), (args.policy_width, args.policy_depth)
-    key = jax.random.PRNGKey(args.seed)
-    actor, critic, value = build_models(obs_dim, goal_dim, act_dim, args.policy_std, key, *sizes)
-    init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # the kernels' Adam states
-    actor_opt = init(args.policy_lr, actor) if args.mix == "sum" else (init(args.policy_lr, actor),) * 2  # a term each
-    opts = actor_opt, init(args.critic_lr, critic), init(args.vf_lr, value)
-    L = Learner(actor, critic, critic, value, *opts, RunningStats.init(obs_dim), RunningStats.init(goal_dim))
+    L = init_learner(args, obs_dim, goal_dim, act_dim)
     buf = run.allocate(buffer_init, args.buffer_size // T, T, obs_dim, goal_dim, act_dim)  # in full: it never grows
     mib, capacity = sum(x.nbytes for x in buf[:5]) / 2**20, len(buf.rewards)
     print(f"replay buffer: {mib:.1f} MiB for {capacity} episodes ({capacity * T} transitions)", file=sys.stderr)

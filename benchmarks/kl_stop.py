@@ -43,15 +43,12 @@ def first_past(kl, target, n_steps):
 
 def load(ph, run):
     """The run's Args, the checkpoint's step, Learner and B, in the structures train() builds."""
-    import equinox as eqx  # noqa: PLC0415
     import gymnasium as gym  # noqa: PLC0415
-    import jax  # noqa: PLC0415
-    import optax  # noqa: PLC0415
 
     ckpt = os.path.join(run, "checkpoint.ckpt")
     if not os.path.isfile(ckpt):
         raise UsageError(f"no checkpoint.ckpt in {run} (see ppgi_her.py --checkpoint-every)")
-    cfg, names = config_of(ckpt), [f.name for f in dataclasses.fields(ph.Args)]
+    cfg, names = ph.with_added(config_of(ckpt)), [f.name for f in dataclasses.fields(ph.Args)]  # M = N before M's flag
     if missing := [n for n in names if n not in cfg]:  # a flag added later keeps the behaviour before it by default
         flags = ", ".join("--" + n.replace("_", "-") for n in missing)
         print(f"notice: {run} predates {flags}: the default{'s' * (len(missing) > 1)} taken", file=sys.stderr)
@@ -63,13 +60,8 @@ def load(ph, run):
         raise UsageError(f"{run}: {e}") from None
     env, T = ph.make_env(a.env_id)(), gym.spec(a.env_id).max_episode_steps
     (obs_dim, goal_dim), act_dim = ph.env_dims(env.observation_space), env.action_space.shape[0]
-    sizes = (a.critic_width, a.critic_depth), (a.policy_width, a.policy_depth)
-    actor, critic, value = ph.build_models(obs_dim, goal_dim, act_dim, a.policy_std, jax.random.PRNGKey(0), *sizes)
-    init = lambda lr, net: optax.adam(lr).init(eqx.filter(net, eqx.is_array))  # as train() builds the Learner
-    actor_opt = init(a.policy_lr, actor) if a.mix == "sum" else (init(a.policy_lr, actor),) * 2
-    stats = ph.RunningStats.init(obs_dim), ph.RunningStats.init(goal_dim)
-    like = ph.Learner(actor, critic, critic, value, actor_opt, init(a.critic_lr, critic), init(a.vf_lr, value), *stats)
-    like = like, ph.buffer_init(a.buffer_size // T, T, obs_dim, goal_dim, act_dim)
+    buf = ph.buffer_init(a.buffer_size // T, T, obs_dim, goal_dim, act_dim)
+    like = ph.init_learner(a, obs_dim, goal_dim, act_dim), buf  # as train() builds them
     try:
         with open(ckpt, "rb") as f:
             state = pickle.load(f)
@@ -150,7 +142,7 @@ def measure(ph, a, global_step, L, buf, draws, seed):
             decoupled = a.ppo_correction == "decoupled"
             logp_b = ph.behaviour_logp(L.actor, norm, obs, goal, act, space, explore) if decoupled else None
             data = ph.OnPolicyBatch(obs, goal, act, adv.T.reshape(-1), logp_b)
-            q = ph.sample_batches(buf, rng, a.pi_iters, a.batch_size, future_p, recent=a.eta == "recent")
+            q = ph.sample_batches(buf, rng, a.pi_iters, a.policy_batch_size, future_p, recent=a.eta == "recent")
             out.append(policy_steps(ph, L, norm, data, q, nu, a))
     finally:
         envs.close()

@@ -102,7 +102,9 @@ def test_help_gives_one_paragraph_per_flag_and_no_none(script):
 # -3 / -3 / -7: a read for readability (one NOTICES comment, grad_norms' dict, pstats split; in ppgi_her.py also
 # grad's closure and NON_NEGATIVE / FRACTIONS on a line each); tiny runs' CSVs and saved models are unchanged.
 # 0 / 0 / +3: --policy-batch-size, M apart from N (Alg. 2 line 20's M states; ppgi.py's and ppgi_cv.py's flag).
-CEILINGS = {"ppgi.py": 705, "ppgi_cv.py": 742, "ppgi_her.py": 951}
+# 0 / 0 / +5: init_learner, train()'s initial Learner as a function, which the tools that read a checkpoint into
+# train()'s structures (kl_stop.py, eval_parallel.py) build theirs with instead of a copy of train()'s lines.
+CEILINGS = {"ppgi.py": 705, "ppgi_cv.py": 742, "ppgi_her.py": 956}
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
