@@ -1019,15 +1019,16 @@ class Run(contextlib.ExitStack):
         print(f"model saved to {path}", file=sys.stderr)
 
 
-# Args fields added since runs were first written, each with the value that reproduces a run without it: ppgi_her.py's
-# Q-term states M were --batch-size's N before --policy-batch-size (ppgi.py and ppgi_cv.py have always had it)
-ADDED = dict(policy_batch_size=lambda cfg: cfg.get("batch_size"))
+# Args fields added since runs were first written: the value that reproduces a run without one, or None where none
+# does. ppgi_her.py's Q-term states M were --batch-size's N before --policy-batch-size (a config with her_k is its);
+# ppgi.py and ppgi_cv.py have always had the flag, so theirs is never filled.
+ADDED = dict(policy_batch_size=lambda cfg: cfg.get("batch_size") if "her_k" in cfg else None)
 
 
 def with_added(cfg) -> dict:
     """A config or checkpoint written before some of Args' fields existed, with the values that reproduce it."""
-    names = {f.name for f in fields(Args)}
-    return {k: f(cfg) for k, f in ADDED.items() if k in names and k not in cfg} | cfg
+    names, added = {f.name for f in fields(Args)}, {k: f(cfg) for k, f in ADDED.items()}
+    return {k: v for k, v in added.items() if k in names and k not in cfg and v is not None} | cfg
 
 
 def read_config(run_dir) -> dict:

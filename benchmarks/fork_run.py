@@ -7,7 +7,8 @@ lifts) without paying for the first half of two runs.
 Only settings that leave every array's shape as it is may change (a network's size, the buffer's, the envs' count
 would not fit the checkpoint), and the new config must pass the script's own checks. The copy keeps progress.csv up
 to the checkpoint (the rows after it are the original's), and `forked_from.json` records the source, its step and
-the changes; `--resume` rewrites config.json and drops nothing of that file.
+the changes; `--resume` rewrites config.json and drops nothing of that file. `batch_size` is the critic's N only: the
+Q term's M is `policy_batch_size` (a run from before that flag keeps its M = N).
 
     python benchmarks/fork_run.py runs/<run> runs/<new> --set norm_clip_positions=10 [--set her_k=16 ...]
 """
@@ -25,8 +26,8 @@ from cli import Parser, UsageError, usage_errors  # noqa: E402
 
 # what a checkpoint's arrays and host state do not depend on (ppgi_her.py's Args fields)
 CHANGEABLE = """nu nu_end nu_hold_epochs nu_step nu_step_every eta her her_k gamma gae_lambda critic_iters batch_size
-    critic_lr polyak clip_target action_l2 policy_lr pi_iters clip_coef target_kl kl_stop kl_estimate vf_lr v_iters
-    ppo_correction norm_clip norm_clip_positions strong_exploration random_eps noise_eps n_eval_episodes
+    policy_batch_size critic_lr polyak clip_target action_l2 policy_lr pi_iters clip_coef target_kl kl_stop kl_estimate
+    vf_lr v_iters ppo_correction norm_clip norm_clip_positions strong_exploration random_eps noise_eps n_eval_episodes
     checkpoint_every keep_checkpoints total_timesteps exp_name""".split()
 
 
@@ -81,7 +82,7 @@ def fork(ph, src, dst, pairs):
         raise UsageError(f"{progress} is missing or shorter than its checkpoint: the rows it continues are lost")
     with open(progress, "rb") as f:
         head = f.read(saved["progress_bytes"])
-    saved["config"] = saved["config"] | changes
+    saved["config"] = ph.with_added(saved["config"]) | changes  # a field added since filled as in config.json
     record = dict(source=os.path.abspath(src), global_step=saved["global_step"], changes=changes)
     out = lambda name: os.path.join(dst, name)  # the script's write_atomic makes the folder and writes each file whole
     ph.write_atomic(out("progress.csv"), lambda f: f.write(head))

@@ -66,7 +66,7 @@ def config_of(path):
                     cfg = json.load(fh)
             except ValueError:
                 raise UsageError(f"{f} is not JSON") from None
-            if cfg.get("script") != "ppgi_her.py":
+            if not isinstance(cfg, dict) or cfg.get("script") != "ppgi_her.py":
                 raise UsageError(f"{f} is not the config of a ppgi_her.py run")
             return cfg
     raise UsageError(f"no config.json beside {path} or in its parent folder")

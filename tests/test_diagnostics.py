@@ -256,3 +256,17 @@ def test_bad_input_is_one_line_and_exit_code_2(tool, args, message, capsys, monk
         tool.main(args)
     assert e.value.code == 2
     assert capsys.readouterr().err == f"{os.path.basename(tool.__file__)}: error: {message}\n"
+
+
+def test_a_config_json_that_is_not_an_object_is_one_line(tmp_path, capsys):
+    """A config.json of valid JSON that is not an object (`[]`) was an AttributeError traceback in the tools that read
+    a run's config (kl_stop.py, eval_parallel.py --run, critic_error.py, gripper_paths.py)."""
+    (tmp_path / "checkpoint.ckpt").write_bytes(b"not read")
+    (tmp_path / "config.json").write_text("[]")
+    with pytest.raises(SystemExit) as e:
+        kl_stop.main([str(tmp_path)])
+    err = capsys.readouterr().err
+    assert (
+        e.value.code == 2
+        and err == f"kl_stop.py: error: {tmp_path}/config.json is not the config of a ppgi_her.py run\n"
+    )

@@ -108,3 +108,22 @@ def test_an_older_config_or_a_short_progress_csv_is_refused(source, tmp_path, ca
         assert e.value.code == 2 and message in err and err.count("\n") == 1, err
         assert not (tmp_path / "new").exists()
         shutil.rmtree(old)
+
+
+def test_a_run_from_before_policy_batch_size_forks_with_a_new_n_and_resumes(source, tmp_path):
+    """A run written before --policy-batch-size (its config.json and checkpoint without the field: M was N) forked
+    with another N keeps its M = the old N in both, so --resume takes the fork. Defect it fails on: the checkpoint's
+    config left without the field, filled on resume from the new N (refused as another run's checkpoint)."""
+    import pickle  # noqa: PLC0415
+
+    import ppgi_her as ph  # noqa: PLC0415
+
+    old = shutil.copytree(source, tmp_path / "old")
+    cfg = {k: v for k, v in json.loads((old / "config.json").read_text()).items() if k != "policy_batch_size"}
+    (old / "config.json").write_text(json.dumps(cfg))
+    saved = pickle.loads((old / ph.CHECKPOINT).read_bytes())
+    saved["config"] = {k: v for k, v in saved["config"].items() if k != "policy_batch_size"}
+    (old / ph.CHECKPOINT).write_bytes(pickle.dumps(saved))
+    fork_run.main([str(old), str(tmp_path / "new"), "--set", "batch_size=16", "--set", "total_timesteps=500"])
+    args = ph.load_run(ph.Args(resume=str(tmp_path / "new")), ["--resume"])[0]
+    assert (args.batch_size, args.policy_batch_size) == (16, cfg["batch_size"]) == (16, 32)

@@ -539,6 +539,17 @@ def test_a_config_written_before_a_field_existed_resumes_with_the_value_that_rep
     assert args == H.check_args(H.Args(**{k: v for k, v in cfg.items() if k != "script"}))
 
 
+def test_an_added_field_is_filled_only_in_configs_of_the_script_it_was_added_to():
+    """ppgi.py and ppgi_cv.py have always had --policy-batch-size (M 4000 against N 256): a config of theirs without it
+    is damaged, not older, and is refused as before; ppgi_her.py's gets M = N. Defect it fails on: the fill not
+    limited to hindsight configs (a locomotion run resumed at M = 256)."""
+    import ppgi  # noqa: PLC0415
+
+    assert "policy_batch_size" not in ppgi.with_added(dict(env_id="Hopper-v5", batch_size=256))
+    assert H.with_added(dict(env_id="FetchPush-v4", batch_size=256, her_k=8))["policy_batch_size"] == 256
+    assert H.with_added(dict(batch_size=256, her_k=8, policy_batch_size=64))["policy_batch_size"] == 64
+
+
 def test_an_nu_end_the_run_never_reaches_is_refused():
     """An annealing whose hold outlasts the run would leave nu where it started without a word: refused, one line.
     A last, partial epoch counts (600.1k steps at the defaults are 61 epochs, the last one cycle long)."""
